@@ -221,13 +221,10 @@ fn gp(path: &std::path::Path, repeats: usize, json: bool) -> Result<(), CliError
     use crate::ident::identify::Identified;
     let id = Identified::from_json(&super::io::read_text(path)?)?;
     let repeats = repeats.max(1);
-    let datasets: Vec<Dataset> = std::iter::once(None)
-        .chain((0..id.groups.len()).map(Some))
-        .map(|which| {
-            crate::ident::identify::pairs(&id.data.training, which)
-                .into_iter()
-                .unzip()
-        })
+    let datasets: Vec<Dataset> = id
+        .training_pairs()?
+        .into_iter()
+        .map(|p| p.into_iter().unzip())
         .collect();
     let fit_all = |opts: &FitOptions| -> Result<(f64, Vec<TorqueModel>), CliError> {
         let t0 = Instant::now();

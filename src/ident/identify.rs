@@ -129,8 +129,11 @@ pub struct Sample {
     pub config_rad: ConfigAngles,
     /// τ₀ = p(q) (N·m), about the first four configuration angles.
     pub passive_nm: [f64; 4],
-    /// R_j(q) = τ₀ − τ_j per group; `None` where that hold was flagged.
-    pub groups_nm: Vec<Option<[f64; 4]>>,
+    /// Configuration held under each group's stimulation, and the torque τ_j = Jᵀ F_j
+    /// measured there; `None` where that hold was flagged.
+    pub groups_hold: Vec<Option<(ConfigAngles, [f64; 4])>>,
+    /// Why each group's hold cannot be used, if it cannot.
+    pub groups_flag: Vec<Option<String>>,
     /// Why the target is unusable, if it is.
     pub flag: Option<String>,
 }
@@ -138,14 +141,16 @@ pub struct Sample {
 fn to_sample(plant: &Plant, r: &TargetRecord) -> Sample {
     let q0 = &r.passive.q_rad;
     let tau0 = hand_force_torques(plant, q0, &r.passive.force_n);
-    let groups = r
+    let holds = r
         .active
         .iter()
         .enumerate()
         .map(|(g, h)| {
             r.usable_for(g).then(|| {
-                let tj = hand_force_torques(plant, &h.q_rad, &h.force_n);
-                [0, 1, 2, 3].map(|k| tau0[k] - tj[k])
+                (
+                    h.config_rad,
+                    hand_force_torques(plant, &h.q_rad, &h.force_n),
+                )
             })
         })
         .collect();
@@ -153,7 +158,8 @@ fn to_sample(plant: &Plant, r: &TargetRecord) -> Sample {
         target_m: r.target_m,
         config_rad: r.passive.config_rad,
         passive_nm: tau0,
-        groups_nm: groups,
+        groups_hold: holds,
+        groups_flag: r.active.iter().map(|h| h.flag.clone()).collect(),
         flag: r.flag().map(str::to_string),
     }
 }
@@ -268,7 +274,7 @@ pub struct Identified {
 /// that the noise level is identifiable.
 const MIN_TARGETS: usize = 16;
 
-fn rel_error(model: &TorqueModel, samples: &[(ConfigAngles, [f64; 4])]) -> f64 {
+fn rel_error(model: &TorqueModel, samples: &[TorquePair]) -> f64 {
     let (mut err, mut mag) = (0.0, 0.0);
     for (q, t) in samples {
         let p = model.predict_mean(q);
@@ -284,19 +290,32 @@ fn rel_error(model: &TorqueModel, samples: &[(ConfigAngles, [f64; 4])]) -> f64 {
     }
 }
 
-/// The usable (configuration, torque) pairs of model `which` (None: passive; Some(g):
-/// group g) in `data`.
-pub fn pairs(data: &[Sample], which: Option<usize>) -> Vec<(ConfigAngles, [f64; 4])> {
+/// A training or validation pair: configuration (rad) and torque (N·m).
+pub type TorquePair = (ConfigAngles, [f64; 4]);
+
+/// The usable (configuration, torque) pairs of the passive model p(q) in `data`.
+pub fn passive_pairs(data: &[Sample]) -> Vec<TorquePair> {
     data.iter()
         .filter(|s| s.flag.is_none())
-        .filter_map(|s| match which {
-            None => Some((s.config_rad, s.passive_nm)),
-            Some(g) => s
-                .groups_nm
-                .get(g)
-                .copied()
-                .flatten()
-                .map(|t| (s.config_rad, t)),
+        .map(|s| (s.config_rad, s.passive_nm))
+        .collect()
+}
+
+/// The usable (configuration, torque) pairs of group g's R_g(q) in `data`, with the
+/// identified passive model `passive`.
+///
+/// The PI protocol holds the wrist, not the configuration: under stimulation the arm
+/// turns about the shoulder–wrist axis (tens of degrees for the deltoids), so τ₀ and
+/// τ_g are measured at different configurations, and the thesis's R_g = τ₀ − τ_g mixes
+/// two of them. The pair is therefore taken at the stimulated configuration q_g,
+/// R_g(q_g) = p̂(q_g) − τ_g, with p̂ identified from the passive holds.
+pub fn group_pairs(data: &[Sample], g: usize, passive: &TorqueModel) -> Vec<TorquePair> {
+    data.iter()
+        .filter(|s| s.flag.is_none())
+        .filter_map(|s| s.groups_hold.get(g).copied().flatten())
+        .map(|(q, tau)| {
+            let p = passive.predict_mean(&q);
+            (q, [0, 1, 2, 3].map(|k| p[k] - tau[k]))
         })
         .collect()
 }
@@ -315,103 +334,105 @@ pub fn fit(
     let names: Vec<String> = std::iter::once("passive".to_string())
         .chain(groups.iter().map(|g| g.name.clone()))
         .collect();
-    // The GP-only and parametric-only fits first: the semiparametric search also starts
-    // from the GP-only hyperparameters, and keeps whichever start reaches the higher
-    // marginal likelihood. From the data-driven start alone, L-BFGS often settles where
-    // the SE part has collapsed into noise (then semiparametric = parametric).
-    let fit_one =
-        |m: usize, variant: Variant, start: Option<HyperFit>| -> Result<TorqueModel, IdentError> {
-            let which = m.checked_sub(1);
-            let train = pairs(&data.training, which);
-            if train.len() < MIN_TARGETS {
-                return Err(IdentError::TooFewTargets {
-                    model: names[m].clone(),
-                    used: train.len(),
-                    needed: MIN_TARGETS,
-                });
-            }
-            let mut opts = options.clone();
-            opts.variant = variant;
-            if let (Some(prev), Variant::Semiparametric) = (priors, variant) {
-                let prev_model = if m == 0 {
-                    Some(&prev.passive)
-                } else {
-                    prev.muscles.get(m - 1)
-                };
-                if let Some(p) = prev_model.and_then(|d| TorqueModel::from_data(d.clone()).ok()) {
-                    opts.priors = p.posterior_priors();
-                    if let Some(h) = p.hyperparameters() {
-                        opts.hyper = HyperFit::WarmStart(h);
-                    }
+    let fit_one = |m: usize,
+                   train: &[TorquePair],
+                   variant: Variant,
+                   start: Option<HyperFit>|
+     -> Result<TorqueModel, IdentError> {
+        if train.len() < MIN_TARGETS {
+            return Err(IdentError::TooFewTargets {
+                model: names[m].clone(),
+                used: train.len(),
+                needed: MIN_TARGETS,
+            });
+        }
+        let mut opts = options.clone();
+        opts.variant = variant;
+        if let (Some(prev), Variant::Semiparametric) = (priors, variant) {
+            let prev_model = if m == 0 {
+                Some(&prev.passive)
+            } else {
+                prev.muscles.get(m - 1)
+            };
+            if let Some(p) = prev_model.and_then(|d| TorqueModel::from_data(d.clone()).ok()) {
+                opts.priors = p.posterior_priors();
+                if let Some(h) = p.hyperparameters() {
+                    opts.hyper = HyperFit::WarmStart(h);
                 }
             }
-            if let Some(h) = start {
-                opts.hyper = h;
-            }
-            let inputs: Vec<ConfigAngles> = train.iter().map(|p| p.0).collect();
-            let outputs: Vec<[f64; 4]> = train.iter().map(|p| p.1).collect();
-            TorqueModel::fit(&inputs, &outputs, &opts).map_err(|source| IdentError::Fit {
-                model: names[m].clone(),
-                source,
-            })
-        };
-    let first: Vec<(usize, Variant)> = (0..names.len())
-        .flat_map(|m| [Variant::ParametricOnly, Variant::GpOnly].map(|v| (m, v)))
-        .collect();
-    let others: Vec<Result<TorqueModel, IdentError>> = first
-        .par_iter()
-        .map(|&(m, v)| fit_one(m, v, None))
-        .collect();
-    let others: Vec<TorqueModel> = others.into_iter().collect::<Result<_, _>>()?;
-    let semi: Vec<Result<TorqueModel, IdentError>> = (0..names.len())
-        .into_par_iter()
-        .map(|m| {
-            let plain = fit_one(m, Variant::Semiparametric, None)?;
-            let Some(h) = others[2 * m + 1].hyperparameters() else {
-                return Ok(plain);
-            };
-            let warm = fit_one(m, Variant::Semiparametric, Some(HyperFit::WarmStart(h)))?;
-            let lml = |t: &TorqueModel| {
-                t.log_marginal_likelihood()
-                    .map_or(f64::NEG_INFINITY, |l| l.iter().sum())
-            };
-            Ok(if lml(&warm) > lml(&plain) {
-                warm
-            } else {
-                plain
-            })
+        }
+        if let Some(h) = start {
+            opts.hyper = h;
+        }
+        let inputs: Vec<ConfigAngles> = train.iter().map(|p| p.0).collect();
+        let outputs: Vec<[f64; 4]> = train.iter().map(|p| p.1).collect();
+        TorqueModel::fit(&inputs, &outputs, &opts).map_err(|source| IdentError::Fit {
+            model: names[m].clone(),
+            source,
         })
-        .collect();
-    let mut by_model: Vec<Vec<TorqueModel>> = Vec::with_capacity(names.len());
-    let mut others = others.into_iter();
-    for s in semi {
-        let parametric = others
-            .next()
-            .ok_or_else(|| IdentError::Corrupt("missing fit".into()))?;
-        let gp_only = others
-            .next()
-            .ok_or_else(|| IdentError::Corrupt("missing fit".into()))?;
-        by_model.push(vec![s?, parametric, gp_only]);
-    }
-    let mut validation = BTreeMap::new();
-    for (m, fits) in by_model.iter().enumerate() {
-        let held = pairs(&data.held_out, m.checked_sub(1));
-        validation.insert(
-            names[m].clone(),
-            VariantErrors {
-                semiparametric: rel_error(&fits[0], &held),
-                parametric: rel_error(&fits[1], &held),
-                gp: rel_error(&fits[2], &held),
+    };
+    // The three variants of one model. The GP-only and parametric-only fits come first:
+    // the semiparametric search also starts from the GP-only hyperparameters, and keeps
+    // whichever start reaches the higher marginal likelihood. From the data-driven start
+    // alone, L-BFGS often settles where the SE part has collapsed into noise (then
+    // semiparametric = parametric).
+    let fit_variants = |m: usize, train: &[TorquePair]| -> Result<[TorqueModel; 3], IdentError> {
+        let (parametric, gp_only) = rayon::join(
+            || fit_one(m, train, Variant::ParametricOnly, None),
+            || fit_one(m, train, Variant::GpOnly, None),
+        );
+        let (parametric, gp_only) = (parametric?, gp_only?);
+        let (plain, warm) = rayon::join(
+            || fit_one(m, train, Variant::Semiparametric, None),
+            || {
+                gp_only
+                    .hyperparameters()
+                    .map(|h| {
+                        fit_one(
+                            m,
+                            train,
+                            Variant::Semiparametric,
+                            Some(HyperFit::WarmStart(h)),
+                        )
+                    })
+                    .transpose()
             },
+        );
+        let plain = plain?;
+        let lml = |t: &TorqueModel| {
+            t.log_marginal_likelihood()
+                .map_or(f64::NEG_INFINITY, |l| l.iter().sum())
+        };
+        let semi = match warm? {
+            Some(w) if lml(&w) > lml(&plain) => w,
+            _ => plain,
+        };
+        Ok([semi, parametric, gp_only])
+    };
+    let passive_fits = fit_variants(0, &passive_pairs(&data.training))?;
+    let p_hat = &passive_fits[0];
+    let group_fits: Vec<[TorqueModel; 3]> = (0..groups.len())
+        .into_par_iter()
+        .map(|g| fit_variants(g + 1, &group_pairs(&data.training, g, p_hat)))
+        .collect::<Result<_, _>>()?;
+    let mut validation = BTreeMap::new();
+    let score = |fits: &[TorqueModel; 3], held: &[TorquePair]| VariantErrors {
+        semiparametric: rel_error(&fits[0], held),
+        parametric: rel_error(&fits[1], held),
+        gp: rel_error(&fits[2], held),
+    };
+    validation.insert(
+        names[0].clone(),
+        score(&passive_fits, &passive_pairs(&data.held_out)),
+    );
+    for (g, fits) in group_fits.iter().enumerate() {
+        validation.insert(
+            names[g + 1].clone(),
+            score(fits, &group_pairs(&data.held_out, g, p_hat)),
         );
     }
     let targets_flagged = data.training.iter().filter(|s| s.flag.is_some()).count();
-    let mut stored = by_model
-        .into_iter()
-        .map(|mut f| f.swap_remove(0).into_data());
-    let passive = stored
-        .next()
-        .ok_or_else(|| IdentError::Corrupt("no passive model".into()))?;
+    let [passive, ..] = passive_fits;
     Ok(Identified {
         schema: IDENT_SCHEMA,
         model_name: model.name.clone(),
@@ -421,8 +442,11 @@ pub fn fit(
         targets_used: data.training.len() - targets_flagged,
         targets_flagged,
         data,
-        passive,
-        muscles: stored.collect(),
+        passive: passive.into_data(),
+        muscles: group_fits
+            .into_iter()
+            .map(|[semi, ..]| semi.into_data())
+            .collect(),
         validation,
     })
 }
@@ -470,6 +494,14 @@ impl Identified {
             .map(|(g, d)| rebuild(&g.name, d))
             .collect::<Result<Vec<_>, _>>()?;
         Ok((passive, muscles))
+    }
+
+    /// The training pairs of every model: the passive one first, then one per group.
+    pub fn training_pairs(&self) -> Result<Vec<Vec<TorquePair>>, IdentError> {
+        let (passive, _) = self.torque_models()?;
+        Ok(std::iter::once(passive_pairs(&self.data.training))
+            .chain((0..self.groups.len()).map(|g| group_pairs(&self.data.training, g, &passive)))
+            .collect())
     }
 
     /// Check that this identification belongs to `model`.

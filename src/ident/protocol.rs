@@ -31,7 +31,10 @@ pub struct ProtocolSettings {
     pub active_s: f64,
     /// Fraction of each phase averaged for the force and configuration.
     pub average_fraction: f64,
-    /// A hold whose mean wrist error over the averaging window exceeds this is flagged.
+    /// A passive hold whose mean wrist error over the averaging window exceeds this is
+    /// flagged: the target was not reached. A stimulated hold is not held to it, since
+    /// its torque is taken at the configuration actually held
+    /// ([`crate::ident::identify::group_pairs`]); it only has to settle.
     pub settle_tolerance_m: f64,
     /// A hold whose wrist still moves faster than this over the window is flagged.
     pub settle_speed_mps: f64,
@@ -171,6 +174,7 @@ fn hold_phase(
     u: &[f64],
     duration_s: f64,
     approach_s: f64,
+    check_error: bool,
 ) -> Result<Hold, SimError> {
     let n = plant.ndof();
     let start = plant.wrist_position(&stepper.x[..n]);
@@ -224,7 +228,7 @@ fn hold_phase(
     let config = config_sum.map(|c| c / w);
     let err = err_sum / w;
     let mut flag = None;
-    if err > s.settle_tolerance_m || speed > s.settle_speed_mps {
+    if (check_error && err > s.settle_tolerance_m) || speed > s.settle_speed_mps {
         flag = Some(format!(
             "the PI hold did not settle (mean wrist error {:.1} mm, speed {:.1} mm/s)",
             err * 1e3,
@@ -290,6 +294,7 @@ pub fn run_target(
             &zeros,
             s.passive_s,
             s.approach_s,
+            true,
         )?;
         Ok((hold, stepper))
     });
@@ -327,6 +332,7 @@ pub fn run_target(
                 &u,
                 s.active_s,
                 0.0,
+                false,
             )
             .unwrap_or_else(|e| failed_hold(plant, format!("the stimulated hold failed: {e}")))
         })
