@@ -1,10 +1,11 @@
 //! fesarm: musculoskeletal arm simulation, patient arm identification and EMG-influenced
 //! FES control for stroke rehabilitation research.
 //!
-//! See `ARCHITECTURE.md` for the map of modules. The core (`model`, `sim`) is pure and
-//! synchronous; the shell (`cli`) does the file I/O.
+//! See `ARCHITECTURE.md` for the map of modules. The core (`model`, `sim`, `ident`,
+//! `control`) is pure and synchronous; the shell (`cli`) does the file I/O.
 
 pub mod cli;
+pub mod control;
 pub mod ident;
 pub mod model;
 pub mod sim;
