@@ -9,6 +9,18 @@
 
 use std::ops::{Add, AddAssign, Div, Mul, MulAssign, Neg, Sub, SubAssign};
 
+/// a·b + c, fused where the target has FMA (x86-64-v3, see `.cargo/config.toml`): one
+/// instruction and one rounding. Without hardware FMA `f64::mul_add` is a slow library
+/// call, so the fallback is a plain multiply and add.
+#[inline(always)]
+pub fn fma(a: f64, b: f64, c: f64) -> f64 {
+    if cfg!(target_feature = "fma") {
+        a.mul_add(b, c)
+    } else {
+        a * b + c
+    }
+}
+
 /// The scalar interface the generic multibody code needs: `f64` and [`Dual`].
 pub trait Real:
     Copy
@@ -144,7 +156,8 @@ impl<const N: usize> Mul for Dual<N> {
     fn mul(self, o: Self) -> Self {
         let mut eps = [0.0; N];
         for i in 0..N {
-            eps[i] = self.eps[i] * o.re + o.eps[i] * self.re;
+            // One FMA per partial (x86-64-v3 has them; the product rule's two terms).
+            eps[i] = fma(self.eps[i], o.re, o.eps[i] * self.re);
         }
         Dual {
             re: self.re * o.re,

@@ -7,6 +7,7 @@
 
 use super::dual::Dual;
 use super::dual::Real;
+use super::kinematics::Pose;
 use super::multibody::{MbScratch, generalized_forces};
 use super::muscle::{PathScratch, PowTable};
 use super::{Loads, Plant};
@@ -41,6 +42,8 @@ pub struct Jacobians {
     pub df4_du: Vec<f64>,
     paths: PathScratch,
     skeleton: SkeletonScratch,
+    /// The pose at q, from the skeleton pass.
+    pose: Pose,
 }
 
 /// Reusable dual-number buffers for the skeleton pass, kept between evaluations so the
@@ -82,6 +85,7 @@ impl Jacobians {
             df4_du: vec![0.0; m],
             paths: PathScratch::default(),
             skeleton: SkeletonScratch::default(),
+            pose: Pose::default(),
         }
     }
 
@@ -147,7 +151,6 @@ fn skeleton_linearized<const N: usize>(
     let SkeletonBuffers {
         q: qv,
         qd: qdv,
-        qdd: qddv,
         out,
         mb,
     } = buffers;
@@ -155,11 +158,13 @@ fn skeleton_linearized<const N: usize>(
     qv.extend((0..n).map(|i| Dual::variable(q[i], i)));
     qdv.clear();
     qdv.extend((0..n).map(|i| Dual::variable(qd[i], n + i)));
-    qddv.clear();
-    qddv.extend(qdd.iter().map(|&v| Dual::from_f64(v)));
     out.clear();
     out.resize(n, Dual::from_f64(0.0));
-    generalized_forces(plant, qv, qdv, qddv, loads, mb, out);
+    generalized_forces(plant, qv, qdv, qdd, loads, mb, out);
+    // The pass's values are the pose at q: the mass matrix needs no second forward sweep.
+    // Frames without mass, load or contact in their subtree were skipped, but no body
+    // has such an ancestor, so M is unaffected.
+    jac.pose.set_values(plant, &mb.frames, &mb.axes);
     for (i, o) in out.iter().enumerate() {
         jac.f[n + i] = o.re;
         for j in 0..n {
@@ -173,7 +178,6 @@ fn skeleton_linearized<const N: usize>(
 struct SkeletonBuffers<const N: usize> {
     q: Vec<Dual<N>>,
     qd: Vec<Dual<N>>,
-    qdd: Vec<Dual<N>>,
     out: Vec<Dual<N>>,
     mb: MbScratch<Dual<N>>,
 }
@@ -183,7 +187,6 @@ impl<const N: usize> Default for SkeletonBuffers<N> {
         SkeletonBuffers {
             q: Vec::new(),
             qd: Vec::new(),
-            qdd: Vec::new(),
             out: Vec::new(),
             mb: MbScratch::new(),
         }
@@ -261,8 +264,7 @@ impl Plant {
             11 => skeleton_linearized::<22>(self, q, qd, qdd, loads, jac),
             _ => skeleton_linearized::<24>(self, q, qd, qdd, loads, jac),
         }
-        let pose = self.pose(q);
-        jac.mass.copy_from(&self.mass_matrix(&pose));
+        self.mass_matrix_into(&jac.pose, &mut jac.mass);
         for i in 0..n {
             jac.f[i] = qd[i] - xdot[i];
             let (tau, dtau) = self.passive_moment(i, q[i], qd[i]);
@@ -270,24 +272,20 @@ impl Plant {
             jac.f2_q[(i, i)] += dtau;
             jac.f2_qd[(i, i)] -= self.b_nms;
         }
-        let pow = PowTable::new(q);
-        self.paths.evaluate(&pow, &mut jac.paths);
-        let mut grad = [0.0; crate::model::MAX_DOFS];
+        self.paths
+            .lengths(q, &mut jac.paths, &mut jac.length_m, &mut jac.dl_dq);
         for j in 0..m {
-            let path = &self.muscles[j].path;
-            grad[..path.nlocal()].iter_mut().for_each(|g| *g = 0.0);
-            let lm = self.paths.length_grad(j, &jac.paths, &mut grad);
+            let lm = jac.length_m[j];
             let (sj, aj) = (x[2 * n + j], x[2 * n + m + j]);
             let c = self.contraction(j, lm, sj, xdot[2 * n + j], aj);
-            self.paths.add_weight(j, c.force_n, &mut jac.paths);
-            let row = &mut jac.dl_dq[j * n..(j + 1) * n];
-            row.iter_mut().for_each(|v| *v = 0.0);
-            for (k, &dk) in path.dofs.iter().enumerate() {
-                row[dk] = grad[k];
-                jac.f[n + dk] -= grad[k] * c.force_n;
-            }
-            // −∂L ∂F/∂Lm ∂Lᵀ over the element's DoF span (column-major slices).
+            // ∂L/∂q is zero outside the element's DoF span.
             let span = self.muscles[j].span.clone();
+            let row = &jac.dl_dq[j * n..(j + 1) * n];
+            let f2 = &mut jac.f.as_mut_slice()[n + span.start..n + span.end];
+            for (fk, &g) in f2.iter_mut().zip(&row[span.clone()]) {
+                *fk -= g * c.force_n;
+            }
+            // −∂L ∂F/∂Lm ∂Lᵀ over the span (column-major slices).
             let fq = jac.f2_q.as_mut_slice();
             let rows = &row[span.clone()];
             for b in span.clone() {
@@ -299,7 +297,6 @@ impl Plant {
                     }
                 }
             }
-            jac.length_m[j] = lm;
             jac.force_n[j] = c.force_n;
             jac.dforce_ds[j] = c.dforce_ds;
             jac.dg_dlm[j] = c.dg_dlm;
@@ -314,6 +311,6 @@ impl Plant {
         }
         // −Σ_j F_j ∇²L_j, summed over the shared monomials.
         self.paths
-            .add_weighted_hessian(&jac.paths, -1.0, &mut jac.f2_q);
+            .add_weighted_hessian(&mut jac.paths, &jac.force_n, -1.0, &mut jac.f2_q);
     }
 }

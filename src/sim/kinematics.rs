@@ -10,7 +10,7 @@ use super::spatial::*;
 use nalgebra::{DMatrix, Matrix3xX};
 
 /// Poses of every frame at configuration q, with the world joint axes.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Default)]
 pub struct Pose {
     pub frames: Vec<FrameState<f64>>,
     axes: Vec<[f64; 3]>,
@@ -103,23 +103,33 @@ impl Plant {
     pub fn mass_matrix(&self, pose: &Pose) -> DMatrix<f64> {
         let n = self.ndof();
         let mut m = DMatrix::zeros(n, n);
+        self.mass_matrix_into(pose, &mut m);
+        m
+    }
+
+    /// [`Self::mass_matrix`] into an existing n×n matrix (the step reuses its buffer).
+    pub(crate) fn mass_matrix_into(&self, pose: &Pose, m: &mut DMatrix<f64>) {
+        let n = self.ndof();
+        m.fill(0.0);
         for (k, f) in self.frames.iter().enumerate() {
             let Some(b) = &f.body else { continue };
             let s = &pose.frames[k];
             let (jv, jw) = self.jacobian_columns(pose, k, s.point(&b.com_m));
             let iw = rotate_inertia(&s.rot, &b.inertia_kgm2);
-            for j in 0..n {
+            // The Jacobian columns of DoFs that do not move the body are zero.
+            let dofs = &self.frame_dofs[k];
+            let ms = m.as_mut_slice(); // column-major n×n
+            for (jj, &j) in dofs.iter().enumerate() {
                 let iwj = mat_vec(&iw, jw[j]);
-                for i in 0..=j {
+                for &i in &dofs[..=jj] {
                     let v = b.mass_kg * dot(jv[i], jv[j]) + dot(jw[i], iwj);
-                    m[(i, j)] += v;
+                    ms[i + j * n] += v;
                     if i != j {
-                        m[(j, i)] += v;
+                        ms[j + i * n] += v;
                     }
                 }
             }
         }
-        m
     }
 }
 
@@ -127,6 +137,34 @@ impl Plant {
 type Columns = [[f64; 3]; crate::model::MAX_DOFS];
 
 impl Pose {
+    /// Overwrite with the values of a forward pass in another scalar (the dual-number
+    /// skeleton pass), reusing the buffers.
+    pub(crate) fn set_values<T: Real>(
+        &mut self,
+        plant: &Plant,
+        frames: &[FrameState<T>],
+        axes: &[V3<T>],
+    ) {
+        let re3 = |v: &V3<T>| [v[0].re(), v[1].re(), v[2].re()];
+        self.frames.clear();
+        self.frames.extend(frames.iter().map(|f| FrameState {
+            rot: [re3(&f.rot[0]), re3(&f.rot[1]), re3(&f.rot[2])],
+            origin: re3(&f.origin),
+            omega: re3(&f.omega),
+            alpha: re3(&f.alpha),
+            vel: re3(&f.vel),
+            acc: re3(&f.acc),
+        }));
+        self.axes.clear();
+        self.axes.extend(axes.iter().map(re3));
+        self.axis_start.clear();
+        let mut k = 0;
+        for f in &plant.frames {
+            self.axis_start.push(k);
+            k += f.rotations.len();
+        }
+    }
+
     pub fn point(&self, frame: usize, local: &[f64; 3]) -> [f64; 3] {
         self.frames[frame].point(local)
     }

@@ -188,6 +188,9 @@ pub struct Plant {
     pub(crate) ancestors: Vec<Vec<usize>>,
     /// The muscle paths over shared monomials, for the hot path.
     pub(crate) paths: muscle::PathTable,
+    /// Per frame, the DoFs (ascending) of the joints on its path to the root: the only
+    /// non-zero columns of its Jacobians.
+    pub(crate) frame_dofs: Vec<Vec<usize>>,
     /// Frames whose subtree carries a body, a load point or a contact point; the others
     /// exert no force and the dynamics skip them.
     pub(crate) dynamic_frame: Vec<bool>,
@@ -237,7 +240,7 @@ impl Plant {
                 }),
             });
         }
-        let ancestors = (0..frames.len())
+        let ancestors: Vec<Vec<usize>> = (0..frames.len())
             .map(|mut k| {
                 let mut path = vec![k];
                 while let Some(p) = frames[k].parent {
@@ -245,6 +248,19 @@ impl Plant {
                     k = p;
                 }
                 path
+            })
+            .collect();
+        let frame_dofs = ancestors
+            .iter()
+            .map(|path| {
+                let mut dofs: Vec<usize> = path
+                    .iter()
+                    .flat_map(|&a| frames[a].translations.iter().chain(&frames[a].rotations))
+                    .filter_map(|axis| axis.dof)
+                    .collect();
+                dofs.sort_unstable();
+                dofs.dedup();
+                dofs
             })
             .collect();
         let h = &model.hill;
@@ -338,6 +354,7 @@ impl Plant {
             lo: model.dofs.iter().map(|d| d.range_rad[0]).collect(),
             hi: model.dofs.iter().map(|d| d.range_rad[1]).collect(),
             ancestors,
+            frame_dofs,
             paths: muscle::PathTable::new(&[], 0),
             dynamic_frame: Vec::new(),
             model,

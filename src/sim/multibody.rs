@@ -46,7 +46,7 @@ pub fn forward<T: Real>(
     plant: &Plant,
     q: &[T],
     qd: &[T],
-    qdd: &[T],
+    qdd: &[f64],
     frames: &mut Vec<FrameState<T>>,
     axes: &mut Vec<V3<T>>,
 ) {
@@ -60,7 +60,7 @@ fn forward_frames<T: Real>(
     plant: &Plant,
     q: &[T],
     qd: &[T],
-    qdd: &[T],
+    qdd: &[f64],
     frames: &mut Vec<FrameState<T>>,
     axes: &mut Vec<V3<T>>,
     dynamics_only: bool,
@@ -84,46 +84,72 @@ fn forward_frames<T: Real>(
             None => &ground,
         };
         // Joint offset in the parent frame, with its rates (translations are linear in q).
-        let mut d = lift3::<T>(&f.location_m);
-        let mut dd = zero3::<T>();
-        let mut ddd = zero3::<T>();
+        // Its constant part (location, and the c0 of every translation) stays f64.
+        let mut d0 = f.location_m;
+        let mut moving = false;
         for t in &f.translations {
-            let (val, rate, acc) = match t.dof {
-                Some(k) => (q[k] * t.c1 + t.c0, qd[k] * t.c1, qdd[k] * t.c1),
-                None => (T::from_f64(t.c0), T::zero(), T::zero()),
-            };
-            let ax = lift3::<T>(&t.axis);
-            d = add(d, scale(ax, val));
-            dd = add(dd, scale(ax, rate));
-            ddd = add(ddd, scale(ax, acc));
+            for i in 0..3 {
+                d0[i] += t.axis[i] * t.c0;
+            }
+            moving |= t.dof.is_some();
         }
-        let r = mat_vec(&p.rot, d);
-        let rd = mat_vec(&p.rot, dd);
-        let rdd = mat_vec(&p.rot, ddd);
-        let mut s = FrameState {
-            rot: p.rot,
-            origin: add(p.origin, r),
-            omega: p.omega,
-            alpha: p.alpha,
-            vel: add(add(p.vel, cross(p.omega, r)), rd),
-            acc: add(
-                add(
+        let mut s = if moving {
+            let mut d = lift3::<T>(&d0);
+            let mut dd = zero3::<T>();
+            let mut ddd = zero3::<T>();
+            for t in &f.translations {
+                if let Some(k) = t.dof {
+                    let a = &t.axis;
+                    let (v, rate) = (q[k] * t.c1, qd[k] * t.c1);
+                    d = add(d, [v * a[0], v * a[1], v * a[2]]);
+                    dd = add(dd, [rate * a[0], rate * a[1], rate * a[2]]);
+                    ddd = add(ddd, lift3(&a.map(|ai| ai * t.c1 * qdd[k])));
+                }
+            }
+            let r = mat_vec(&p.rot, d);
+            let rd = mat_vec(&p.rot, dd);
+            let rdd = mat_vec(&p.rot, ddd);
+            FrameState {
+                rot: p.rot,
+                origin: add(p.origin, r),
+                omega: p.omega,
+                alpha: p.alpha,
+                vel: add(add(p.vel, cross(p.omega, r)), rd),
+                acc: add(
+                    add(
+                        add(p.acc, cross(p.alpha, r)),
+                        cross(p.omega, cross(p.omega, r)),
+                    ),
+                    add(scale_f(cross(p.omega, rd), 2.0), rdd),
+                ),
+            }
+        } else {
+            // A fixed offset: no relative velocity or acceleration, and R·d with d
+            // constant (the common case, e.g. every joint of the default arm).
+            let r = mat_vec_f(&p.rot, &d0);
+            FrameState {
+                rot: p.rot,
+                origin: add(p.origin, r),
+                omega: p.omega,
+                alpha: p.alpha,
+                vel: add(p.vel, cross(p.omega, r)),
+                acc: add(
                     add(p.acc, cross(p.alpha, r)),
                     cross(p.omega, cross(p.omega, r)),
                 ),
-                add(scale_f(cross(p.omega, rd), 2.0), rdd),
-            ),
+            }
         };
         for rot in &f.rotations {
             let w = axis_in_world(&s.rot, &rot.axis);
             axes.push(w);
-            let (theta, rate, acc) = match rot.dof {
-                Some(k) => (q[k] * rot.c1 + rot.c0, qd[k] * rot.c1, qdd[k] * rot.c1),
-                None => (T::from_f64(rot.c0), T::zero(), T::zero()),
+            let Some(k) = rot.dof else {
+                s.rot = rotate_about(&s.rot, &rot.axis, T::from_f64(rot.c0));
+                continue;
             };
+            let (theta, rate, acc) = (q[k] * rot.c1 + rot.c0, qd[k] * rot.c1, qdd[k] * rot.c1);
             let wr = scale(w, rate);
             // α gains ẇθ̇ + wθ̈ with ẇ = ω×w; ω gains wθ̇ (w is fixed in the frame before the rotation).
-            s.alpha = add(add(s.alpha, scale(w, acc)), cross(s.omega, wr));
+            s.alpha = add(add(s.alpha, scale_f(w, acc)), cross(s.omega, wr));
             s.omega = add(s.omega, wr);
             s.rot = rotate_about(&s.rot, &rot.axis, theta);
         }
@@ -171,7 +197,7 @@ pub fn generalized_forces<T: Real>(
     plant: &Plant,
     q: &[T],
     qd: &[T],
-    qdd: &[T],
+    qdd: &[f64],
     loads: &Loads,
     sc: &mut MbScratch<T>,
     out: &mut [T],

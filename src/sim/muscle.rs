@@ -2,6 +2,7 @@
 //! and pennation, with the analytic partial derivatives the stepper needs
 //! (`DAS3-PHYSICS.md` §5, §6).
 
+use super::dual::fma;
 use super::{Muscle, Plant, SimError, input_error};
 use crate::model::{MAX_EXPONENT, Model, Polynomial};
 
@@ -346,198 +347,396 @@ impl Plant {
     }
 }
 
-/// All musculotendon paths of a model over one table of distinct monomials.
+/// All musculotendon paths of a model over one table of shared monomials.
 ///
-/// DAS3's 138 paths have 1052 terms but only 189 distinct monomials. Each monomial's
-/// value, gradient and Hessian entries are computed once per evaluation, and the muscle
-/// part of ∂f₂/∂q, −Σ_j F_j ∇²L_j, is accumulated as −Σ_t w_t ∇²m_t with
-/// w_t = Σ_j F_j c_jt. Indices into the flat scratch buffers are precomputed so that the
-/// hot loops are plain gathers.
+/// DAS3's 138 paths have 1052 terms but only 189 distinct monomials (the default arm:
+/// 1068 terms, 97 monomials). Every derivative of a monomial is a multiple of another
+/// monomial, ∂m/∂q_d = e_d·m/q_d and ∂²m/∂q_a∂q_b = e_a(e_b − δ_ab)·m/(q_a q_b), so the
+/// table works over the *closure* of the path monomials under division by one DoF
+/// (108 monomials for the default arm). Their values μ are one product each, μ_s =
+/// μ_parent·q_d, which also keeps the derivative exact at q = 0 (`DAS3-PHYSICS.md` §6
+/// "Quirk").
+///
+/// Each distinct path monomial t gets a row ξ_t = [m_t, ∂m_t/∂q_0, …, ∂m_t/∂q_{n−1}]
+/// padded to a multiple of four, so an element's length and full gradient ∂L/∂q are one
+/// sum Σ_t c_t·ξ_t of short dense rows (two AVX2 registers per term for n ≤ 7) instead of
+/// 1 + (factors per term) scalar gathers. The muscle part of ∂f₂/∂q, −Σ_j F_j ∇²L_j, is
+/// accumulated as −Σ_t w_t ∇²m_t with w_t = Σ_j F_j c_jt, over the few Hessian entries
+/// each monomial has.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PathTable {
-    /// Factors (global DoF, exponent) of each distinct monomial.
-    monomials: Vec<Vec<(u16, u8)>>,
-    /// Per element: (coefficient, monomial) of each term.
-    terms: Vec<Vec<(f64, u32)>>,
-    /// Per element, per local DoF: (coefficient, flat index into the gradient buffer) of
-    /// the partials that sum to ∂L/∂q_k, so each sum stays in a register.
-    grad_terms: Vec<Vec<Vec<(f64, u32)>>>,
-    /// Per monomial, its Hessian entries: factor pair (i, j), and the column-major n×n
-    /// positions (a, b) and (b, a) they go to.
+    ndof: usize,
+    /// Row width: 1 + ndof rounded up to a multiple of four.
+    width: usize,
+    /// Closure monomials s ≥ 1 as (parent, DoF): μ_s = μ_parent·q_DoF, parents first;
+    /// monomial 0 is the constant 1.
+    chain: Vec<(u32, u16)>,
+    /// Closure index of each row's (distinct path) monomial.
+    row_monomial: Vec<u32>,
+    /// Row r's non-zero derivative entries are row_deriv[deriv_start[r]..deriv_start[r + 1]]:
+    /// (1 + d, closure index of m_r/q_d, e_d).
+    deriv_start: Vec<u32>,
+    row_deriv: Vec<(u32, u32, f64)>,
+    /// Element j's terms are (term_coef, term_row, term_offset)[term_start[j]..term_start[j + 1]]:
+    /// coefficient, row r and the row's offset r·width into the scratch table.
+    term_start: Vec<u32>,
+    term_coef: Vec<f64>,
+    term_row: Vec<u32>,
+    term_offset: Vec<u32>,
+    /// Row r's users are (user_coef, user_element)[user_start[r]..user_start[r + 1]]: the
+    /// terms c_jt of every element j over that monomial, so that w_t = Σ_j F_j c_jt is a
+    /// gather into a register rather than a scatter over the rows.
+    user_start: Vec<u32>,
+    user_coef: Vec<f64>,
+    user_element: Vec<u32>,
+    /// Row r's Hessian entries are hess_entries[hess_start[r]..hess_start[r + 1]]:
+    /// (coefficient e_a(e_b − δ_ab), closure index of m_r/(q_a q_b), packed upper-triangle
+    /// position of (a, b)).
     hess_start: Vec<u32>,
-    hess_entries: Vec<(u8, u8, u32, u32)>,
+    hess_entries: Vec<(f64, u32, u32)>,
+    /// Packed upper-triangle position → column-major positions (a + b·n, b + a·n).
+    packed: Vec<(u32, u32)>,
 }
 
 /// Values and derivatives of every monomial at one q.
 #[derive(Debug, Clone, Default)]
 pub struct PathScratch {
-    value: Vec<f64>,
-    /// Monomial t's partial over its factor i at t·MAX_FACTORS + i.
-    grad: Vec<f64>,
-    /// One value per Hessian entry.
+    /// Closure monomial values μ.
+    mu: Vec<f64>,
+    /// Rows ξ_t, `width` values each.
+    xi: Vec<f64>,
+    /// Packed upper triangle of Σ_t w_t ∇²m_t.
     hess: Vec<f64>,
-    /// Weights w_t for the Hessian accumulation.
-    weight: Vec<f64>,
 }
-
-const MF: usize = crate::model::MAX_FACTORS;
 
 impl PathTable {
     pub(crate) fn new(paths: &[&CompiledPolynomial], ndof: usize) -> PathTable {
-        let mut index = std::collections::HashMap::new();
-        let mut monomials: Vec<Vec<(u16, u8)>> = Vec::new();
-        let mut terms = Vec::with_capacity(paths.len());
-        let mut grad_terms = Vec::with_capacity(paths.len());
+        use std::collections::HashMap;
+        type Exps = Vec<u8>;
+        let dense = |p: &CompiledPolynomial, t: usize| -> Exps {
+            let mut e = vec![0u8; ndof];
+            for f in &p.factors[p.start[t] as usize..p.start[t + 1] as usize] {
+                e[f.dof as usize] += f.exp;
+            }
+            e
+        };
+        // Distinct path monomials (the rows) and each element's terms over them.
+        let mut row_of: HashMap<Exps, u32> = HashMap::new();
+        let mut rows: Vec<Exps> = Vec::new();
+        let mut term_start = vec![0u32];
+        let (mut term_coef, mut term_row) = (Vec::new(), Vec::new());
         for p in paths {
-            let mut element = Vec::with_capacity(p.coefs.len());
-            let mut per_dof = vec![Vec::new(); p.dofs.len()];
             for (t, &c) in p.coefs.iter().enumerate() {
-                let fs = &p.factors[p.start[t] as usize..p.start[t + 1] as usize];
-                let mut key: Vec<(u16, u8)> = fs.iter().map(|f| (f.dof, f.exp)).collect();
-                key.sort_unstable();
-                let id = *index.entry(key.clone()).or_insert_with(|| {
-                    monomials.push(key.clone());
-                    monomials.len() - 1
+                let e = dense(p, t);
+                let r = *row_of.entry(e.clone()).or_insert_with(|| {
+                    rows.push(e);
+                    (rows.len() - 1) as u32
                 });
-                element.push((c, id as u32));
-                for (i, (dof, _)) in key.iter().enumerate() {
-                    if let Some(col) = p.dofs.iter().position(|d| *d == *dof as usize) {
-                        per_dof[col].push((c, (id * MF + i) as u32));
-                    }
+                term_coef.push(c);
+                term_row.push(r);
+            }
+            term_start.push(term_coef.len() as u32);
+        }
+        // The closure under division by one DoF, ordered by total degree so that every
+        // monomial's parent (itself divided by its first DoF) comes before it.
+        let mut closure: Vec<Exps> = Vec::new();
+        let mut seen: std::collections::HashSet<Exps> = std::collections::HashSet::new();
+        let mut stack: Vec<Exps> = rows.clone();
+        stack.push(vec![0; ndof]);
+        while let Some(e) = stack.pop() {
+            if !seen.insert(e.clone()) {
+                continue;
+            }
+            for d in 0..ndof {
+                if e[d] > 0 {
+                    let mut lower = e.clone();
+                    lower[d] -= 1;
+                    stack.push(lower);
                 }
             }
-            terms.push(element);
-            grad_terms.push(per_dof);
+            closure.push(e);
         }
+        closure.sort_by_key(|e| (e.iter().map(|&v| u32::from(v)).sum::<u32>(), e.clone()));
+        let index: HashMap<Exps, u32> = closure
+            .iter()
+            .enumerate()
+            .map(|(i, e)| (e.clone(), i as u32))
+            .collect();
+        let lower = |e: &Exps, a: usize, b: Option<usize>| -> u32 {
+            let mut l = e.clone();
+            l[a] -= 1;
+            if let Some(b) = b {
+                l[b] -= 1;
+            }
+            index[&l]
+        };
+        let chain = closure
+            .iter()
+            .skip(1)
+            .map(|e| {
+                let d = e.iter().position(|&v| v > 0).unwrap_or(0);
+                (lower(e, d, None), d as u16)
+            })
+            .collect();
+        let width = (ndof + 1).div_ceil(4) * 4;
+        let packed_pos = |a: usize, b: usize| (b * (b + 1) / 2 + a) as u32; // a ≤ b
+        let mut packed = vec![(0u32, 0u32); ndof * (ndof + 1) / 2];
+        for b in 0..ndof {
+            for a in 0..=b {
+                packed[packed_pos(a, b) as usize] = ((a + b * ndof) as u32, (b + a * ndof) as u32);
+            }
+        }
+        let mut row_deriv = Vec::new();
+        let mut deriv_start = vec![0u32];
         let mut hess_start = vec![0u32];
         let mut hess_entries = Vec::new();
-        for fs in &monomials {
-            for i in 0..fs.len() {
-                for j in i..fs.len() {
-                    if i == j && fs[i].1 < 2 {
-                        continue;
+        for e in &rows {
+            for a in 0..ndof {
+                if e[a] == 0 {
+                    continue;
+                }
+                let ea = f64::from(e[a]);
+                row_deriv.push(((1 + a) as u32, lower(e, a, None), ea));
+                if e[a] >= 2 {
+                    let k = ea * (ea - 1.0);
+                    hess_entries.push((k, lower(e, a, Some(a)), packed_pos(a, a)));
+                }
+                for b in a + 1..ndof {
+                    if e[b] > 0 {
+                        let k = ea * f64::from(e[b]);
+                        hess_entries.push((k, lower(e, a, Some(b)), packed_pos(a, b)));
                     }
-                    let (a, b) = (fs[i].0 as usize, fs[j].0 as usize);
-                    hess_entries.push((
-                        i as u8,
-                        j as u8,
-                        (a + b * ndof) as u32,
-                        (b + a * ndof) as u32,
-                    ));
                 }
             }
             hess_start.push(hess_entries.len() as u32);
+            deriv_start.push(row_deriv.len() as u32);
+        }
+        let term_offset = term_row.iter().map(|&r| r * width as u32).collect();
+        let mut users: Vec<Vec<(f64, u32)>> = vec![Vec::new(); rows.len()];
+        for j in 0..paths.len() {
+            for t in term_start[j] as usize..term_start[j + 1] as usize {
+                users[term_row[t] as usize].push((term_coef[t], j as u32));
+            }
+        }
+        let mut user_start = vec![0u32];
+        let (mut user_coef, mut user_element) = (Vec::new(), Vec::new());
+        for list in &users {
+            for &(c, j) in list {
+                user_coef.push(c);
+                user_element.push(j);
+            }
+            user_start.push(user_coef.len() as u32);
         }
         PathTable {
-            monomials,
-            terms,
-            grad_terms,
+            ndof,
+            width,
+            chain,
+            row_monomial: rows.iter().map(|e| index[e]).collect(),
+            deriv_start,
+            row_deriv,
+            term_start,
+            term_coef,
+            term_row,
+            term_offset,
+            user_start,
+            user_coef,
+            user_element,
             hess_start,
             hess_entries,
+            packed,
         }
     }
 
+    /// Number of distinct path monomials.
     pub fn monomial_count(&self) -> usize {
-        self.monomials.len()
+        self.row_monomial.len()
     }
 
-    /// Evaluate every monomial's value, gradient and Hessian entries at q.
-    pub(crate) fn evaluate(&self, pow: &PowTable, sc: &mut PathScratch) {
-        let nm = self.monomials.len();
-        sc.value.resize(nm, 0.0);
-        sc.grad.resize(nm * MF, 0.0);
-        sc.hess.resize(self.hess_entries.len(), 0.0);
-        sc.weight.clear();
-        sc.weight.resize(nm, 0.0);
-        for (t, fs) in self.monomials.iter().enumerate() {
-            let k = fs.len();
-            let mut v = [0.0; MF];
-            let mut d = [0.0; MF];
-            let mut dd = [0.0; MF];
-            for (i, &(dof, e)) in fs.iter().enumerate() {
-                let p = &pow.pow[dof as usize];
-                let e = e as usize;
-                v[i] = p[e];
-                d[i] = e as f64 * p[e - 1];
-                dd[i] = if e >= 2 {
-                    (e * (e - 1)) as f64 * p[e - 2]
-                } else {
-                    0.0
-                };
+    /// Evaluate every monomial at q (`ndof` entries), then every element's length L_j
+    /// and gradient ∂L_j/∂q (row-major m×n into `dl_dq`).
+    pub(crate) fn lengths(
+        &self,
+        q: &[f64],
+        sc: &mut PathScratch,
+        length: &mut [f64],
+        dl_dq: &mut [f64],
+    ) {
+        match self.width {
+            4 => self.lengths_w::<4>(q, sc, length, dl_dq),
+            8 => self.lengths_w::<8>(q, sc, length, dl_dq),
+            12 => self.lengths_w::<12>(q, sc, length, dl_dq),
+            _ => self.lengths_w::<16>(q, sc, length, dl_dq),
+        }
+    }
+
+    /// [`Self::lengths`] with the row width a constant, so that rows are built and summed
+    /// in vector registers.
+    fn lengths_w<const W: usize>(
+        &self,
+        q: &[f64],
+        sc: &mut PathScratch,
+        length: &mut [f64],
+        dl_dq: &mut [f64],
+    ) {
+        sc.mu.resize(self.chain.len() + 1, 0.0);
+        sc.mu[0] = 1.0;
+        for (s, &(parent, d)) in self.chain.iter().enumerate() {
+            sc.mu[s + 1] = sc.mu[parent as usize] * q[d as usize];
+        }
+        let nr = self.row_monomial.len();
+        sc.xi.resize(nr * W, 0.0);
+        // Written in place: a row built on the stack and copied would be stored as
+        // scalars and reloaded as vectors, which stalls store-to-load forwarding.
+        for (r, (xi, &s)) in sc
+            .xi
+            .chunks_exact_mut(W)
+            .zip(&self.row_monomial)
+            .enumerate()
+        {
+            xi.fill(0.0);
+            xi[0] = sc.mu[s as usize];
+            let (d0, d1) = (
+                self.deriv_start[r] as usize,
+                self.deriv_start[r + 1] as usize,
+            );
+            for &(k, lower, e) in &self.row_deriv[d0..d1] {
+                xi[k as usize] = e * sc.mu[lower as usize];
             }
-            // Products of all factor values but one (or two): prefix/suffix-free because
-            // k ≤ MAX_FACTORS is small.
-            let others = |skip_a: usize, skip_b: usize| {
-                let mut r = 1.0;
-                for (j, vj) in v[..k].iter().enumerate() {
-                    if j != skip_a && j != skip_b {
-                        r *= vj;
+        }
+
+        let n = self.ndof;
+        for (j, (l, out)) in length.iter_mut().zip(dl_dq.chunks_exact_mut(n)).enumerate() {
+            let (t0, t1) = (self.term_start[j] as usize, self.term_start[j + 1] as usize);
+            let (coef, off) = (&self.term_coef[t0..t1], &self.term_offset[t0..t1]);
+            // Independent accumulators shorten the floating-point add latency chain.
+            const U: usize = 4;
+            let mut acc = [[0.0; W]; U];
+            let (cp, op) = (coef.chunks_exact(U), off.chunks_exact(U));
+            let (cr, or) = (cp.remainder(), op.remainder());
+            for (c, o) in cp.zip(op) {
+                for u in 0..U {
+                    let xi = &sc.xi[o[u] as usize..o[u] as usize + W];
+                    for k in 0..W {
+                        acc[u][k] = fma(c[u], xi[k], acc[u][k]);
                     }
                 }
-                r
-            };
-            sc.value[t] = others(MF, MF);
-            let g = &mut sc.grad[t * MF..t * MF + k];
-            for (i, gi) in g.iter_mut().enumerate() {
-                *gi = d[i] * others(i, MF);
             }
-            let (h0, h1) = (self.hess_start[t] as usize, self.hess_start[t + 1] as usize);
-            for (h, &(i, j, _, _)) in sc.hess[h0..h1].iter_mut().zip(&self.hess_entries[h0..h1]) {
-                let (i, j) = (i as usize, j as usize);
-                *h = if i == j {
-                    dd[i] * others(i, MF)
-                } else {
-                    d[i] * d[j] * others(i, j)
-                };
+            for (&c, &o) in cr.iter().zip(or) {
+                let xi = &sc.xi[o as usize..o as usize + W];
+                for k in 0..W {
+                    acc[0][k] = fma(c, xi[k], acc[0][k]);
+                }
             }
-        }
-    }
-
-    /// L_j and its local gradient, from the evaluated monomials.
-    #[inline]
-    pub(crate) fn length_grad(&self, j: usize, sc: &PathScratch, grad: &mut [f64]) -> f64 {
-        let mut l = 0.0;
-        for &(c, t) in &self.terms[j] {
-            l += c * sc.value[t as usize];
-        }
-        for (g, list) in grad.iter_mut().zip(&self.grad_terms[j]) {
-            let mut acc = 0.0;
-            for &(c, idx) in list {
-                acc += c * sc.grad[idx as usize];
+            let sum = |k: usize| (acc[0][k] + acc[1][k]) + (acc[2][k] + acc[3][k]);
+            *l = sum(0);
+            for (k, g) in out.iter_mut().enumerate() {
+                *g = sum(k + 1);
             }
-            *g = acc;
-        }
-        l
-    }
-
-    /// Record element j's force for the Hessian sum.
-    #[inline]
-    pub(crate) fn add_weight(&self, j: usize, force_n: f64, sc: &mut PathScratch) {
-        for &(c, t) in &self.terms[j] {
-            sc.weight[t as usize] += force_n * c;
         }
     }
 
     /// out[a][b] += scale·Σ_j F_j ∂²L_j/∂q_a∂q_b, as Σ_t w_t ∇²m_t.
+    /// `force_n` holds F_j, and `sc` the monomials from [`Self::lengths`] at the same q.
     pub(crate) fn add_weighted_hessian(
         &self,
-        sc: &PathScratch,
+        sc: &mut PathScratch,
+        force_n: &[f64],
         scale: f64,
         out: &mut nalgebra::DMatrix<f64>,
     ) {
-        let fq = out.as_mut_slice();
-        for (t, &w) in sc.weight.iter().enumerate() {
-            let w = w * scale;
-            let (h0, h1) = (self.hess_start[t] as usize, self.hess_start[t + 1] as usize);
-            if w == 0.0 || h0 == h1 {
-                continue;
+        sc.hess.clear();
+        sc.hess.resize(self.packed.len(), 0.0);
+        for r in 0..self.row_monomial.len() {
+            let (h0, h1) = (self.hess_start[r] as usize, self.hess_start[r + 1] as usize);
+            if h0 == h1 {
+                continue; // linear monomials have no curvature
             }
-            for (&h, &(i, j, ab, ba)) in sc.hess[h0..h1].iter().zip(&self.hess_entries[h0..h1]) {
-                fq[ab as usize] += w * h;
-                if i != j {
-                    fq[ba as usize] += w * h;
+            let (u0, u1) = (self.user_start[r] as usize, self.user_start[r + 1] as usize);
+            let mut w = 0.0;
+            for (&c, &j) in self.user_coef[u0..u1]
+                .iter()
+                .zip(&self.user_element[u0..u1])
+            {
+                w = fma(force_n[j as usize], c, w);
+            }
+            for &(k, s, p) in &self.hess_entries[h0..h1] {
+                sc.hess[p as usize] += w * k * sc.mu[s as usize];
+            }
+        }
+        let fq = out.as_mut_slice();
+        for (&h, &(ab, ba)) in sc.hess.iter().zip(&self.packed) {
+            let v = scale * h;
+            fq[ab as usize] += v;
+            if ab != ba {
+                fq[ba as usize] += v;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The table's lengths, gradients and weighted Hessian equal the per-polynomial
+    /// evaluation (two elements sharing monomials, a constant term, exponents up to 3).
+    #[test]
+    fn path_table_matches_polynomials() {
+        let poly = |dofs: Vec<usize>, coefs: Vec<f64>, exps: Vec<Vec<u8>>| {
+            let mut start = vec![0u32];
+            let mut factors = Vec::new();
+            for row in &exps {
+                for (k, &e) in row.iter().enumerate() {
+                    if e > 0 {
+                        factors.push(Factor {
+                            local: k as u8,
+                            dof: dofs[k] as u16,
+                            exp: e,
+                        });
+                    }
+                }
+                start.push(factors.len() as u32);
+            }
+            CompiledPolynomial {
+                dofs,
+                coefs,
+                start,
+                factors,
+            }
+        };
+        let p0 = poly(
+            vec![0, 2],
+            vec![0.3, -1.2, 0.7, 2.1],
+            vec![vec![0, 0], vec![1, 0], vec![2, 1], vec![0, 3]],
+        );
+        let p1 = poly(
+            vec![2, 1, 0],
+            vec![1.5, -0.4, 0.9],
+            vec![vec![1, 0, 2], vec![0, 2, 0], vec![1, 1, 1]],
+        );
+        let n = 3;
+        let table = PathTable::new(&[&p0, &p1], n);
+        let q = [0.4, -0.7, 1.3];
+        let pow = PowTable::new(&q);
+        let mut sc = PathScratch::default();
+        let (mut len, mut dl) = (vec![0.0; 2], vec![0.0; 2 * n]);
+        table.lengths(&q, &mut sc, &mut len, &mut dl);
+        let forces = [3.0, -2.0];
+        let mut expect_h = nalgebra::DMatrix::<f64>::zeros(n, n);
+        for (j, p) in [&p0, &p1].iter().enumerate() {
+            let nl = p.nlocal();
+            let (mut g, mut h) = (vec![0.0; nl], vec![0.0; nl * nl]);
+            let v = p.value_grad_hess(&pow, &mut g, &mut h);
+            assert!((len[j] - v).abs() < 1e-14);
+            for (k, &d) in p.dofs.iter().enumerate() {
+                assert!((dl[j * n + d] - g[k]).abs() < 1e-14);
+                for (l, &e) in p.dofs.iter().enumerate() {
+                    expect_h[(d, e)] += forces[j] * h[k * nl + l];
                 }
             }
         }
+        let mut got_h = nalgebra::DMatrix::<f64>::zeros(n, n);
+        table.add_weighted_hessian(&mut sc, &forces, 1.0, &mut got_h);
+        assert!((got_h - expect_h).abs().max() < 1e-13);
     }
 }

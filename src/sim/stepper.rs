@@ -11,7 +11,8 @@
 //! instead of a dense (2n+2m)³ factorisation.
 
 use super::{Jacobians, Loads, Plant, SimError, input_error};
-use nalgebra::{DMatrix, DVector};
+use crate::model::MAX_DOFS;
+use nalgebra::DVector;
 
 /// Integrator state carried between steps: x, ẋ and the previous excitation.
 #[derive(Debug, Clone)]
@@ -22,9 +23,10 @@ pub struct Stepper {
     pub xdot: Vec<f64>,
     pub u_prev: Vec<f64>,
     jac: Jacobians,
-    k: DMatrix<f64>,
-    rhs: DVector<f64>,
+    /// Per element: r3', the Δs divisor d = ∂g/∂s + ∂g/∂ṡ/h, and Δa.
     r3: Vec<f64>,
+    d: Vec<f64>,
+    da: Vec<f64>,
 }
 
 impl Stepper {
@@ -44,7 +46,6 @@ impl Stepper {
             ));
         }
         plant.check_state(&x, "initial_state")?;
-        let n = plant.ndof();
         Ok(Stepper {
             h_s,
             t_s: 0.0,
@@ -52,9 +53,9 @@ impl Stepper {
             u_prev: vec![0.0; plant.nmus()],
             x,
             jac: Jacobians::new(plant),
-            k: DMatrix::zeros(n, n),
-            rhs: DVector::zeros(n),
             r3: vec![0.0; plant.nmus()],
+            d: vec![0.0; plant.nmus()],
+            da: vec![0.0; plant.nmus()],
         })
     }
 
@@ -84,44 +85,56 @@ impl Stepper {
         let (is, ia) = (2 * n, 2 * n + m);
         plant.linearize(&self.x, &self.xdot, &self.u_prev, loads, &mut self.jac);
         let j = &self.jac;
+        // A plant built for another model may have changed the element count.
+        for v in [&mut self.r3, &mut self.d, &mut self.da] {
+            v.resize(m, 0.0);
+        }
+        let (da, d, r3) = (&mut self.da, &mut self.d, &mut self.r3);
 
-        // Right-hand side blocks r = B·ẋ − f − C·du.
+        // Right-hand side blocks r = B·ẋ − f − C·du, on the stack (n ≤ MAX_DOFS).
         // r1 = −ẋ_q − (q̇ − ẋ_q) = −q̇.
-        let r1: Vec<f64> = (0..n).map(|i| -self.x[n + i]).collect();
-        // r2 = −M·q̈ − f₂.
-        let mut r2: Vec<f64> = (0..n).map(|i| -j.f[n + i]).collect();
-        for (i, r) in r2.iter_mut().enumerate() {
-            for k in 0..n {
-                *r -= j.mass[(i, k)] * self.xdot[n + k];
+        let mut r1 = [0.0; MAX_DOFS];
+        for i in 0..n {
+            r1[i] = -self.x[n + i];
+        }
+        // r2 = −M·q̈ − f₂ (M column-major).
+        let mut r2 = [0.0; MAX_DOFS];
+        for i in 0..n {
+            r2[i] = -j.f[n + i];
+        }
+        let mass = j.mass.as_slice();
+        for (c, &qdd) in self.xdot[n..2 * n].iter().enumerate() {
+            for (r, &mv) in r2[..n].iter_mut().zip(&mass[c * n..(c + 1) * n]) {
+                *r -= mv * qdd;
             }
         }
         // Activation: Δa = r4 / (rate + 1/h).
-        let mut da = vec![0.0; m];
         for k in 0..m {
             let r4 = self.xdot[ia + k] - j.f[ia + k] - j.df4_du[k] * (u[k] - self.u_prev[k]);
             da[k] = r4 / (j.rate[k] + 1.0 / h);
         }
         // Contraction: r3' = g_ṡ·ṡ − g − g_a·Δa; Δs = (r3' − g_Lm·∂L/∂q·Δq) / d.
-        let mut d = vec![0.0; m];
         for k in 0..m {
             d[k] = j.dg_ds[k] + j.dg_dsdot[k] / h;
-            self.r3[k] = j.dg_dsdot[k] * self.xdot[is + k] - j.f[is + k] - j.dg_da[k] * da[k];
+            r3[k] = j.dg_dsdot[k] * self.xdot[is + k] - j.f[is + k] - j.dg_da[k] * da[k];
         }
-        // Schur complement in Δq:
+        // Schur complement in Δq (column-major n×n on the stack):
         // K = f2_q + (f2_qd − M/h)/h + Σ_j (∂F/∂s·g_Lm/d)_j ∂L_j∂L_jᵀ
         // K·Δq = r2 − (f2_qd − M/h)·r1 + Σ_j ∂L_j·∂F/∂s_j·r3'_j/d_j
-        for r in 0..n {
-            for c in 0..n {
-                let a = j.f2_qd[(r, c)] - j.mass[(r, c)] / h;
-                self.k[(r, c)] = j.f2_q[(r, c)] + a / h;
+        let mut kk = [0.0; MAX_DOFS * MAX_DOFS];
+        let (fq, fqd) = (j.f2_q.as_slice(), j.f2_qd.as_slice());
+        for c in 0..n {
+            for r in 0..n {
+                let i = c * n + r;
+                let a = fqd[i] - mass[i] / h;
+                kk[i] = fq[i] + a / h;
                 r2[r] -= a * r1[c];
             }
         }
-        let kk = self.k.as_mut_slice(); // column-major n×n
         for k in 0..m {
             let dl = &j.dl_dq[k * n..(k + 1) * n];
             let w = j.dforce_ds[k] * j.dg_dlm[k] / d[k];
-            let wr = j.dforce_ds[k] * self.r3[k] / d[k];
+            let wr = j.dforce_ds[k] * r3[k] / d[k];
             // ∂L/∂q is zero outside the element's DoF span, so dense slices over the span
             // (contiguous for most elements) vectorise without indirection.
             let span = plant.muscles[k].span.clone();
@@ -137,11 +150,10 @@ impl Stepper {
                 }
             }
         }
-        self.rhs.copy_from_slice(&r2);
-        let lu = self.k.clone().lu();
-        let dq = lu
-            .solve(&self.rhs)
-            .ok_or_else(|| self.diverged("the step matrix is singular"))?;
+        if !lu_solve(&mut kk[..n * n], n, &mut r2[..n]) {
+            return Err(self.diverged("the step matrix is singular"));
+        }
+        let dq = &r2[..n];
 
         // Back-substitute and update.
         for i in 0..n {
@@ -152,12 +164,10 @@ impl Stepper {
             self.xdot[n + i] = dqd / h;
         }
         for k in 0..m {
-            let dl = &j.dl_dq[k * n..(k + 1) * n];
-            let mut gq = 0.0;
-            for &a in &plant.muscles[k].path.dofs {
-                gq += dl[a] * dq[a];
-            }
-            let ds = (self.r3[k] - j.dg_dlm[k] * gq) / d[k];
+            let span = plant.muscles[k].span.clone();
+            let dl = &j.dl_dq[k * n + span.start..k * n + span.end];
+            let gq: f64 = dl.iter().zip(&dq[span]).map(|(a, b)| a * b).sum();
+            let ds = (r3[k] - j.dg_dlm[k] * gq) / d[k];
             self.x[is + k] += ds;
             self.xdot[is + k] = ds / h;
             self.x[ia + k] += da[k];
@@ -214,5 +224,87 @@ impl Stepper {
             });
         }
         Ok(())
+    }
+}
+
+/// Solve A·x = b in place for a column-major n×n `a` by Gaussian elimination with
+/// partial pivoting (Golub & Van Loan, *Matrix Computations*, Alg. 3.4.1); `b` becomes x.
+/// Returns false when a pivot is exactly zero (A singular), as nalgebra's LU does.
+///
+/// Written out rather than taken from nalgebra because the step's system is at most
+/// 12×12: nalgebra's `lu()` allocates its factors and permutation on every call.
+fn lu_solve(a: &mut [f64], n: usize, b: &mut [f64]) -> bool {
+    for k in 0..n {
+        // Pivot: the largest |a_ik| for i ≥ k.
+        let col = &a[k * n..(k + 1) * n];
+        let mut p = k;
+        for i in k + 1..n {
+            if col[i].abs() > col[p].abs() {
+                p = i;
+            }
+        }
+        if col[p] == 0.0 {
+            return false;
+        }
+        if p != k {
+            for c in k..n {
+                a.swap(c * n + k, c * n + p);
+            }
+            b.swap(k, p);
+        }
+        let inv = 1.0 / a[k * n + k];
+        for i in k + 1..n {
+            a[k * n + i] *= inv;
+        }
+        // Trailing update a_ij −= l_ik·u_kj, column by column.
+        let (left, right) = a.split_at_mut((k + 1) * n);
+        let lk = &left[k * n..];
+        for c in 0..n - k - 1 {
+            let col = &mut right[c * n..(c + 1) * n];
+            let u = col[k];
+            if u != 0.0 {
+                for i in k + 1..n {
+                    col[i] -= lk[i] * u;
+                }
+            }
+        }
+        let bk = b[k];
+        for i in k + 1..n {
+            b[i] -= lk[i] * bk;
+        }
+    }
+    // Back substitution with U.
+    for k in (0..n).rev() {
+        b[k] /= a[k * n + k];
+        let bk = b[k];
+        for i in 0..k {
+            b[i] -= a[k * n + i] * bk;
+        }
+    }
+    true
+}
+
+#[cfg(test)]
+mod tests {
+    use super::lu_solve;
+
+    #[test]
+    fn lu_solve_pivots_and_detects_singularity() {
+        // Column-major [[0, 2, 1], [1, 1, 0], [3, 0, 1]] needs a row swap at once.
+        let a = [0.0, 1.0, 3.0, 2.0, 1.0, 0.0, 1.0, 0.0, 1.0];
+        let x = [0.5, -1.0, 2.0];
+        let mut b = [0.0; 3];
+        for c in 0..3 {
+            for r in 0..3 {
+                b[r] += a[c * 3 + r] * x[c];
+            }
+        }
+        let mut lu = a;
+        assert!(lu_solve(&mut lu, 3, &mut b));
+        for i in 0..3 {
+            assert!((b[i] - x[i]).abs() < 1e-14);
+        }
+        let mut singular = [1.0, 2.0, 2.0, 4.0];
+        assert!(!lu_solve(&mut singular, 2, &mut [1.0, 1.0]));
     }
 }
