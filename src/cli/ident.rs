@@ -7,6 +7,22 @@ use crate::ident::targets::GridSpec;
 use std::path::Path;
 use std::time::Instant;
 
+/// A progress bar on stderr, hidden when the output is JSON.
+pub fn progress_bar(what: &str, unit: &str, hidden: bool) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(0);
+    if hidden {
+        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(&format!(
+            "{{msg}} [{{bar:40}}] {{pos}}/{{len}} {unit} ({{elapsed}})"
+        ))
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar.set_message(what.to_string());
+    bar
+}
+
 pub fn identify(
     model_spec: &str,
     groups: &[String],
@@ -25,15 +41,7 @@ pub fn identify(
         grid: GridSpec::with_total(targets),
         ..IdentSettings::default()
     };
-    let bar = indicatif::ProgressBar::new(0);
-    if json {
-        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
-    }
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} targets ({elapsed})")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
-    bar.set_message("PI protocol");
+    let bar = progress_bar("PI protocol", "targets", json);
     let t0 = Instant::now();
     let data = identify::collect(&plant, &settings, &groups, &|done, total| {
         bar.set_length(total as u64);

@@ -12,6 +12,8 @@ pub enum CliError {
     Sim(#[from] crate::sim::SimError),
     #[error(transparent)]
     Ident(#[from] crate::ident::identify::IdentError),
+    #[error(transparent)]
+    Control(#[from] crate::control::ControlError),
     #[error("{path}: {source}")]
     Io {
         path: String,

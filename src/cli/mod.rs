@@ -2,6 +2,7 @@
 //! files, and calls the core.
 
 pub mod bench;
+pub mod control;
 pub mod ident;
 pub mod io;
 
@@ -76,6 +77,11 @@ pub enum Command {
         #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
         q_rad: Vec<f64>,
     },
+    /// Model-based FES control: the feasibility map and quasi-static reaches (thesis ch. 6).
+    Control {
+        #[command(subcommand)]
+        what: control::ControlCommand,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -109,6 +115,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         } => simulate(&model, &scenario, &out),
         Command::Inspect { model, state, json } => inspect(&model, &state, json),
         Command::Bench { what } => bench::run(what),
+        Command::Control { what } => control::run(what),
         Command::Identify {
             model,
             groups,

@@ -7,12 +7,21 @@
 //! * [`path`]: the path planner (§6.2, `find_path`), a chain of feasible wrist positions
 //!   from a start to a target.
 //!
-//! The static controller, the feasibility map and the path follower build on these.
+//! * [`statics`]: the static controller (§6.1), p̂(q_d) plus wrist PID through Jᵀ, then
+//!   the solver; and [`statics::ClosedLoop`], plant and controller stepped together.
+//! * [`ik`]: wrist inverse kinematics for the controller's goals.
+//! * [`feasibility`]: the map of wrist positions the static controller can hold (§6.1).
+//! * [`follower`]: quasi-static path following at the stimulation rate (§6.2) and its metrics.
 
+pub mod feasibility;
+pub mod follower;
+pub mod ik;
 pub mod path;
 pub mod solver;
+pub mod statics;
 
 pub use path::{FeasibleSet, Path, PathError, PathOptions, PathStart, find_path};
 pub use solver::{
     BoundStatus, ExcitationSolution, ExcitationSolver, SolverError, solve_excitations,
 };
+pub use statics::{ArmKnowledge, ControlError, ControllerSettings, Goal, StaticController};

@@ -58,7 +58,8 @@ pub const DEFAULT_MIN_STEP_FRACTION: f64 = 0.5;
 pub const DEFAULT_MAX_STEP_FRACTION: f64 = 1.5;
 
 /// Options of [`find_path`]. See the module documentation for how they are used.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct PathOptions {
     /// The nominal step distance d (m), > 0.
     pub step_m: f64,

@@ -127,6 +127,8 @@ pub fn stim_groups(model: &Model, names: &[String]) -> Result<Vec<StimGroup>, Id
 pub struct Sample {
     pub target_m: [f64; 3],
     pub config_rad: ConfigAngles,
+    /// The plant's joint angles at the end of the passive hold (rad).
+    pub q_rad: Vec<f64>,
     /// τ₀ = p(q) (N·m), about the first four configuration angles.
     pub passive_nm: [f64; 4],
     /// Configuration held under each group's stimulation, and the torque τ_j = Jᵀ F_j
@@ -157,6 +159,7 @@ fn to_sample(plant: &Plant, r: &TargetRecord) -> Sample {
     Sample {
         target_m: r.target_m,
         config_rad: r.passive.config_rad,
+        q_rad: r.passive.q_rad.clone(),
         passive_nm: tau0,
         groups_hold: holds,
         groups_flag: r.active.iter().map(|h| h.flag.clone()).collect(),
@@ -301,21 +304,23 @@ pub fn passive_pairs(data: &[Sample]) -> Vec<TorquePair> {
         .collect()
 }
 
-/// The usable (configuration, torque) pairs of group g's R_g(q) in `data`, with the
-/// identified passive model `passive`.
+/// The usable (configuration, torque) pairs of group g's R_g(q) in `data`: the thesis's
+/// R_g = τ₀ − τ_g (§5.3), at the passive configuration q₀.
 ///
-/// The PI protocol holds the wrist, not the configuration: under stimulation the arm
-/// turns about the shoulder–wrist axis (tens of degrees for the deltoids), so τ₀ and
-/// τ_g are measured at different configurations, and the thesis's R_g = τ₀ − τ_g mixes
-/// two of them. The pair is therefore taken at the stimulated configuration q_g,
-/// R_g(q_g) = p̂(q_g) − τ_g, with p̂ identified from the passive holds.
-pub fn group_pairs(data: &[Sample], g: usize, passive: &TorqueModel) -> Vec<TorquePair> {
+/// The PI protocol holds the wrist, not the arm: under stimulation the arm turns about
+/// the shoulder–wrist axis (tens of degrees for the deltoids) and the biceps supinates
+/// the forearm, so τ_g is measured at another configuration q_g. The pair is still
+/// labelled q₀, because that is the question the controller asks: how the torque needed
+/// to hold posture q₀ changes when group g is stimulated there. Taking the pair at q_g
+/// instead, with R_g(q_g) = p̂(q_g) − τ_g, was tried: its held-out error is lower, but
+/// it puts the data off the postures the controller holds, and the static controller
+/// then held 4–8 % of the feasibility grid instead of 20 % (default arm, λ = 50).
+pub fn group_pairs(data: &[Sample], g: usize) -> Vec<TorquePair> {
     data.iter()
         .filter(|s| s.flag.is_none())
-        .filter_map(|s| s.groups_hold.get(g).copied().flatten())
-        .map(|(q, tau)| {
-            let p = passive.predict_mean(&q);
-            (q, [0, 1, 2, 3].map(|k| p[k] - tau[k]))
+        .filter_map(|s| {
+            let (_, tau) = s.groups_hold.get(g).copied().flatten()?;
+            Some((s.config_rad, [0, 1, 2, 3].map(|k| s.passive_nm[k] - tau[k])))
         })
         .collect()
 }
@@ -410,10 +415,9 @@ pub fn fit(
         Ok([semi, parametric, gp_only])
     };
     let passive_fits = fit_variants(0, &passive_pairs(&data.training))?;
-    let p_hat = &passive_fits[0];
     let group_fits: Vec<[TorqueModel; 3]> = (0..groups.len())
         .into_par_iter()
-        .map(|g| fit_variants(g + 1, &group_pairs(&data.training, g, p_hat)))
+        .map(|g| fit_variants(g + 1, &group_pairs(&data.training, g)))
         .collect::<Result<_, _>>()?;
     let mut validation = BTreeMap::new();
     let score = |fits: &[TorqueModel; 3], held: &[TorquePair]| VariantErrors {
@@ -428,7 +432,7 @@ pub fn fit(
     for (g, fits) in group_fits.iter().enumerate() {
         validation.insert(
             names[g + 1].clone(),
-            score(fits, &group_pairs(&data.held_out, g, p_hat)),
+            score(fits, &group_pairs(&data.held_out, g)),
         );
     }
     let targets_flagged = data.training.iter().filter(|s| s.flag.is_some()).count();
@@ -498,9 +502,8 @@ impl Identified {
 
     /// The training pairs of every model: the passive one first, then one per group.
     pub fn training_pairs(&self) -> Result<Vec<Vec<TorquePair>>, IdentError> {
-        let (passive, _) = self.torque_models()?;
         Ok(std::iter::once(passive_pairs(&self.data.training))
-            .chain((0..self.groups.len()).map(|g| group_pairs(&self.data.training, g, &passive)))
+            .chain((0..self.groups.len()).map(|g| group_pairs(&self.data.training, g)))
             .collect())
     }
 

@@ -1,0 +1,357 @@
+//! Quasi-static path following (thesis §6.2; Wolf & Schearer 2019): a reach as a chain of
+//! feasible static positions, each held by the static controller in turn.
+//!
+//! The plan comes from [`super::path`] over the feasible points of the map. The plant
+//! steps at h = 3 ms; stimulation is recomputed at `update_hz` (30 Hz) and held between
+//! updates; the goal moves to the next waypoint every `time_switch_s` (1.3 s). A waypoint
+//! not reached within the tolerance at its switch is given up to `retries` more periods,
+//! then the follower moves on or, if so configured, stops.
+
+use super::feasibility::FeasibilityMap;
+use super::path::{FeasibleSet, PathOptions, PathStart};
+use super::statics::{
+    ArmKnowledge, ClosedLoop, ControlError, ControllerSettings, LoopSettings, StaticController,
+    invalid,
+};
+use crate::sim::Plant;
+use serde::{Deserialize, Serialize};
+
+/// What the follower does with a waypoint it cannot reach after its retries.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OnMiss {
+    MoveOn,
+    Stop,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FollowerSettings {
+    pub path: PathOptions,
+    /// Time on each waypoint (s); Wolf & Schearer use 1.3 s.
+    pub time_switch_s: f64,
+    /// Extra periods for a waypoint missed at its switch.
+    pub retries: usize,
+    pub on_miss: OnMiss,
+    /// Success: the final wrist error is under this (m).
+    pub tolerance_m: f64,
+    #[serde(rename = "loop")]
+    pub loop_settings: LoopSettings,
+    pub controller: ControllerSettings,
+}
+
+impl Default for FollowerSettings {
+    fn default() -> Self {
+        FollowerSettings {
+            path: PathOptions {
+                tolerance_m: 0.02,
+                ..PathOptions::default()
+            },
+            time_switch_s: 1.3,
+            retries: 2,
+            on_miss: OnMiss::MoveOn,
+            tolerance_m: 0.02,
+            loop_settings: LoopSettings::default(),
+            controller: ControllerSettings::default(),
+        }
+    }
+}
+
+impl FollowerSettings {
+    pub fn validate(&self) -> Result<(), ControlError> {
+        if !(self.time_switch_s > 0.0 && self.time_switch_s <= 60.0) {
+            return Err(invalid("time_switch_s", "must be in (0, 60] s"));
+        }
+        if self.retries > 100 {
+            return Err(invalid("retries", "at most 100"));
+        }
+        if !(self.tolerance_m > 0.0 && self.tolerance_m.is_finite()) {
+            return Err(invalid("tolerance_m", "must be finite and > 0"));
+        }
+        self.loop_settings.validate()
+    }
+}
+
+/// One sample of a reach, at each stimulation update.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TracePoint {
+    pub t_s: f64,
+    pub wrist_m: [f64; 3],
+    /// Index of the waypoint being held.
+    pub waypoint: usize,
+    /// Distance to that waypoint (m).
+    pub error_m: f64,
+    pub u: Vec<f64>,
+}
+
+/// The outcome and metrics of one reach (§6.2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ReachResult {
+    pub start_m: [f64; 3],
+    pub target_m: [f64; 3],
+    /// The planned waypoints, the start first.
+    pub waypoints_m: Vec<[f64; 3]>,
+    /// ‖wrist − target‖ at the end (m).
+    pub final_error_m: f64,
+    /// RMS over the updates of the distance to the waypoint being held (m).
+    pub path_rms_error_m: f64,
+    /// First time the wrist was within the tolerance of the target (s).
+    pub time_to_target_s: Option<f64>,
+    pub success: bool,
+    /// Whether the follower stopped at a missed waypoint (`OnMiss::Stop`).
+    pub stopped: bool,
+    /// Why the trial ended early, if the plant failed (a diverged simulation).
+    pub fault: Option<String>,
+    pub duration_s: f64,
+    /// ∫u dt per group (s).
+    pub stimulation_s: Vec<f64>,
+    /// Largest change of any group's u at one update.
+    pub max_du: f64,
+    pub trace: Vec<TracePoint>,
+}
+
+/// Reach from feasible point `start` of `map` to `target_m`.
+pub fn reach(
+    plant: &Plant,
+    knowledge: &ArmKnowledge,
+    map: &FeasibilityMap,
+    start: usize,
+    target_m: [f64; 3],
+    settings: &FollowerSettings,
+) -> Result<ReachResult, ControlError> {
+    settings.validate()?;
+    map.check(knowledge)?;
+    let feasible: Vec<usize> = map.feasible().map(|(i, _)| i).collect();
+    let Some(start_pos) = feasible.iter().position(|&i| i == start) else {
+        let start_m = map.points.get(start).map_or([f64::NAN; 3], |p| p.wrist_m);
+        return Err(ControlError::InfeasibleStart {
+            start_m,
+            reason: match map.points.get(start) {
+                None => format!("no point {start} in a map of {}", map.points.len()),
+                Some(p) => p.reason.clone().unwrap_or_else(|| "not feasible".into()),
+            },
+        });
+    };
+    let set = FeasibleSet::new(
+        &feasible
+            .iter()
+            .map(|&i| map.points[i].wrist_m)
+            .collect::<Vec<_>>(),
+    )?;
+    let (nearest, miss) = set.nearest(target_m)?;
+    if miss > settings.tolerance_m {
+        return Err(ControlError::Unreachable {
+            target_m,
+            miss_m: miss,
+        });
+    }
+    let path = set.find_path(PathStart::Index(start_pos), target_m, &settings.path)?;
+    let _ = nearest;
+    let points: Vec<&super::feasibility::FeasiblePoint> = path
+        .indices
+        .iter()
+        .map(|&k| &map.points[feasible[k]])
+        .collect();
+    let first = points[0];
+    let ctl = StaticController::new(knowledge, settings.controller.clone())?;
+    let x0 = plant.state_at(&first.q_rad, true);
+    let mut lp = ClosedLoop::new(plant, ctl, x0, settings.loop_settings.clone())?;
+    let h = settings.loop_settings.h_s;
+    let period_steps = (settings.time_switch_s / h).round().max(1.0) as usize;
+    let dist =
+        |a: [f64; 3], b: [f64; 3]| ((0..3).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>()).sqrt();
+    let mut trace = Vec::new();
+    let mut time_to_target = None;
+    let mut stopped = false;
+    let mut fault = None;
+    let last = points.len() - 1;
+    // Waypoint 0 is the start itself: the reach begins by heading for waypoint 1.
+    let mut k = if last == 0 { 0 } else { 1 };
+    'waypoints: loop {
+        let goal = points[k].goal();
+        let mut tries = 0;
+        loop {
+            for _ in 0..period_steps {
+                let updates = lp.update_times_s.len();
+                if let Err(e) = lp.step(&goal) {
+                    fault = Some(e.to_string());
+                    break 'waypoints;
+                }
+                let w = lp.wrist_m();
+                if time_to_target.is_none() && dist(w, target_m) <= settings.tolerance_m {
+                    time_to_target = Some(lp.t_s);
+                }
+                if lp.update_times_s.len() > updates {
+                    trace.push(TracePoint {
+                        t_s: lp.t_s,
+                        wrist_m: w,
+                        waypoint: k,
+                        error_m: dist(w, goal.wrist_m),
+                        u: lp.u.clone(),
+                    });
+                }
+            }
+            if dist(lp.wrist_m(), goal.wrist_m) <= settings.tolerance_m || tries >= settings.retries
+            {
+                break;
+            }
+            tries += 1;
+        }
+        let missed = dist(lp.wrist_m(), goal.wrist_m) > settings.tolerance_m;
+        if k == last {
+            break 'waypoints;
+        }
+        if missed && settings.on_miss == OnMiss::Stop {
+            stopped = true;
+            break 'waypoints;
+        }
+        k += 1;
+    }
+    let final_error_m = trace.last().map_or_else(
+        || dist(lp.wrist_m(), target_m),
+        |p| dist(p.wrist_m, target_m),
+    );
+    let final_error_m = if fault.is_none() {
+        dist(lp.wrist_m(), target_m)
+    } else {
+        final_error_m
+    };
+    let path_rms_error_m = if trace.is_empty() {
+        0.0
+    } else {
+        (trace.iter().map(|p| p.error_m * p.error_m).sum::<f64>() / trace.len() as f64).sqrt()
+    };
+    Ok(ReachResult {
+        start_m: first.wrist_m,
+        target_m,
+        waypoints_m: path.waypoints_m.clone(),
+        final_error_m,
+        path_rms_error_m,
+        time_to_target_s: time_to_target,
+        success: !stopped && fault.is_none() && final_error_m <= settings.tolerance_m,
+        fault,
+        stopped,
+        duration_s: lp.t_s,
+        stimulation_s: lp.stimulation_s.clone(),
+        max_du: lp.max_du,
+        trace,
+    })
+}
+
+/// Summary of several reaches (the `control reach --json` object).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ReachSummary {
+    pub final_error_m: Vec<f64>,
+    pub median_final_error_m: f64,
+    /// Median over the trials of each trial's path RMS error (m).
+    pub path_rms_error_m: f64,
+    pub success_rate: f64,
+    /// Mean over the trials that reached the target (s); `None` if none did.
+    pub mean_time_to_target_s: Option<f64>,
+    /// ∫u dt per group, summed over the trials (s).
+    pub stimulation: std::collections::BTreeMap<String, f64>,
+    pub max_du: f64,
+}
+
+pub fn median(values: &[f64]) -> f64 {
+    let mut v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+pub fn summarise(results: &[ReachResult], group_names: &[String]) -> ReachSummary {
+    let finals: Vec<f64> = results.iter().map(|r| r.final_error_m).collect();
+    let rms: Vec<f64> = results.iter().map(|r| r.path_rms_error_m).collect();
+    let times: Vec<f64> = results.iter().filter_map(|r| r.time_to_target_s).collect();
+    let mut stimulation = std::collections::BTreeMap::new();
+    for (g, name) in group_names.iter().enumerate() {
+        stimulation.insert(
+            name.clone(),
+            results
+                .iter()
+                .map(|r| r.stimulation_s.get(g).copied().unwrap_or(0.0))
+                .sum(),
+        );
+    }
+    let n = results.len().max(1) as f64;
+    ReachSummary {
+        median_final_error_m: median(&finals),
+        final_error_m: finals,
+        path_rms_error_m: median(&rms),
+        success_rate: results.iter().filter(|r| r.success).count() as f64 / n,
+        mean_time_to_target_s: (!times.is_empty())
+            .then(|| times.iter().sum::<f64>() / times.len() as f64),
+        stimulation,
+        max_du: results.iter().map(|r| r.max_du).fold(0.0, f64::max),
+    }
+}
+
+/// A small seeded generator (SplitMix64, Steele et al. 2014) for choosing random starts
+/// reproducibly.
+#[derive(Debug, Clone)]
+pub struct SplitMix64(pub u64);
+
+impl SplitMix64 {
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in 0..n (n > 0).
+    pub fn below(&mut self, n: usize) -> usize {
+        ((self.next_u64() >> 11) as f64 / (1u64 << 53) as f64 * n as f64) as usize % n.max(1)
+    }
+}
+
+/// `count` random feasible starts at least `min_distance_m` from `target_m` from which a
+/// path to the target exists (the feasible set need not be connected), seeded.
+pub fn random_starts(
+    map: &FeasibilityMap,
+    target_m: [f64; 3],
+    min_distance_m: f64,
+    count: usize,
+    seed: u64,
+    path: &PathOptions,
+) -> Result<Vec<usize>, ControlError> {
+    let feasible: Vec<usize> = map.feasible().map(|(i, _)| i).collect();
+    let set = FeasibleSet::new(
+        &feasible
+            .iter()
+            .map(|&i| map.points[i].wrist_m)
+            .collect::<Vec<_>>(),
+    )?;
+    let pool: Vec<usize> = feasible
+        .iter()
+        .enumerate()
+        .filter(|&(_, &i)| {
+            let p = map.points[i].wrist_m;
+            ((0..3).map(|k| (p[k] - target_m[k]).powi(2)).sum::<f64>()).sqrt() >= min_distance_m
+        })
+        .filter(|&(k, _)| {
+            set.find_path(PathStart::Index(k), target_m, path)
+                .is_ok_and(|p| p.within_tolerance)
+        })
+        .map(|(_, &i)| i)
+        .collect();
+    if pool.is_empty() {
+        return Err(invalid(
+            "from",
+            format!(
+                "no feasible start at least {min_distance_m} m from the target has a path to it"
+            ),
+        ));
+    }
+    let mut rng = SplitMix64(seed);
+    Ok((0..count).map(|_| pool[rng.below(pool.len())]).collect())
+}

@@ -1,0 +1,526 @@
+//! The static controller (thesis §6.1; Wolf & Schearer, ICORR 2019): inverse statics
+//! from the identified models plus wrist-position PID feedback.
+//!
+//! At every stimulation update, for a goal (a wrist position and the configuration q_d
+//! that holds it):
+//!
+//! ```text
+//! F   = Kp e + Ki ∫e + Kd ė,          e = wrist_goal − wrist  (N, at the hand)
+//! τ_d = p̂(q_d) + J(q)ᵀ F               (the 4 torques of the configuration angles)
+//! u   = argmin ‖R̂(q_d) u − τ_d‖² + λ‖u‖²,  0 ≤ u ≤ u_max
+//! ```
+//!
+//! p̂ and R̂ are the identified models ([`crate::ident`]): p̂(q) is the hand-equivalent
+//! torque that holds the relaxed arm at q, and column j of R̂ the part of it that group j
+//! supplies at full excitation, so muscles that replace a hand force F_hold + F need
+//! R̂ u = p̂ + Jᵀ F. The controller knows the arm's kinematics (for J, as the thesis
+//! does) and the identified models, never the plant's muscles.
+
+use super::solver::{ExcitationSolver, SolverError};
+use crate::ident::config::{ConfigAngles, config_angles, load_point_jacobian};
+use crate::ident::gp::TorqueModel;
+use crate::ident::identify::{IdentError, Identified};
+use crate::sim::{Loads, Plant, SimError, Stepper};
+use nalgebra::{DMatrix, DVector};
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, thiserror::Error)]
+pub enum ControlError {
+    #[error(transparent)]
+    Ident(#[from] IdentError),
+    #[error(transparent)]
+    Sim(#[from] SimError),
+    #[error(transparent)]
+    Solver(#[from] SolverError),
+    #[error(transparent)]
+    Path(#[from] super::path::PathError),
+    #[error("`{field}` is invalid: {reason}")]
+    Invalid { field: String, reason: String },
+    #[error(
+        "the wrist target {target_m:?} is out of reach: the closest pose leaves it {miss_m:.3} m away"
+    )]
+    Unreachable { target_m: [f64; 3], miss_m: f64 },
+    #[error("the start {start_m:?} is not feasible: {reason}")]
+    InfeasibleStart { start_m: [f64; 3], reason: String },
+    #[error("the feasibility map belongs to another identification ({found}, expected {expected})")]
+    WrongFeasibilityMap { expected: String, found: String },
+}
+
+pub(crate) fn invalid(field: impl Into<String>, reason: impl Into<String>) -> ControlError {
+    ControlError::Invalid {
+        field: field.into(),
+        reason: reason.into(),
+    }
+}
+
+/// What the controller knows of the patient's arm: the identified models and, for each
+/// stimulated group, the plant elements its channel excites.
+#[derive(Debug, Clone)]
+pub struct ArmKnowledge {
+    pub passive: TorqueModel,
+    pub muscles: Vec<TorqueModel>,
+    pub group_names: Vec<String>,
+    /// Plant element indices per group.
+    pub group_elements: Vec<Vec<usize>>,
+    /// Hash of the identification these models come from ([`ident_hash`]).
+    pub ident_hash: String,
+}
+
+/// Content hash of an identification file (FNV-1a of its canonical JSON), the version a
+/// feasibility map belongs to.
+pub fn ident_hash(id: &Identified) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in id.to_json().as_bytes() {
+        h ^= u64::from(*b);
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    format!("{h:016x}")
+}
+
+impl ArmKnowledge {
+    /// The identified models of `id`, checked to belong to the plant's model.
+    pub fn new(id: &Identified, plant: &Plant) -> Result<ArmKnowledge, ControlError> {
+        id.check_model(plant.model())?;
+        let (passive, muscles) = id.torque_models()?;
+        let group_elements = id
+            .groups
+            .iter()
+            .map(|g| {
+                let mut e: Vec<usize> = g
+                    .elements
+                    .iter()
+                    .flat_map(|n| plant.model().select_muscles(n))
+                    .collect();
+                e.sort_unstable();
+                e.dedup();
+                e
+            })
+            .collect();
+        Ok(ArmKnowledge {
+            passive,
+            muscles,
+            group_names: id.groups.iter().map(|g| g.name.clone()).collect(),
+            group_elements,
+            ident_hash: ident_hash(id),
+        })
+    }
+
+    pub fn ngroups(&self) -> usize {
+        self.muscles.len()
+    }
+
+    /// Spread group excitations onto the plant's elements (`out` has one entry per element).
+    pub fn element_excitations(&self, u_groups: &[f64], out: &mut [f64]) {
+        out.fill(0.0);
+        for (elements, &u) in self.group_elements.iter().zip(u_groups) {
+            for &e in elements {
+                if let Some(o) = out.get_mut(e) {
+                    *o = o.max(u);
+                }
+            }
+        }
+    }
+}
+
+/// Gains of the wrist PID (thesis §6.1 tuned Kp = 300, Ki = 100).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PidGains {
+    pub kp_n_per_m: f64,
+    pub ki_n_per_ms: f64,
+    pub kd_ns_per_m: f64,
+    /// Anti-windup: the integral term's force is held within ± this per axis (N).
+    pub integral_limit_n: f64,
+    /// Stiffness toward the goal's configuration angles (N·m/rad), added to τ_d. A wrist
+    /// force cannot turn the arm about the shoulder–wrist axis (Jᵀ F has no component
+    /// along J's null space), so without it the swivel is held by the feedforward alone
+    /// and drifts with its error (feasible share of the default arm's grid: 20 % at 0,
+    /// 28 % at 10, 13 % at 30 N·m/rad).
+    pub config_kp_nm_per_rad: f64,
+}
+
+impl Default for PidGains {
+    fn default() -> Self {
+        PidGains {
+            kp_n_per_m: 300.0,
+            ki_n_per_ms: 100.0,
+            kd_ns_per_m: 0.0,
+            integral_limit_n: 40.0,
+            config_kp_nm_per_rad: 10.0,
+        }
+    }
+}
+
+impl PidGains {
+    pub fn validate(&self) -> Result<(), ControlError> {
+        for (field, v) in [
+            ("pid.kp_n_per_m", self.kp_n_per_m),
+            ("pid.ki_n_per_ms", self.ki_n_per_ms),
+            ("pid.kd_ns_per_m", self.kd_ns_per_m),
+            ("pid.integral_limit_n", self.integral_limit_n),
+            ("pid.config_kp_nm_per_rad", self.config_kp_nm_per_rad),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(invalid(field, format!("{v}: must be finite and ≥ 0")));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The wrist PID: force toward the goal, with a clamped integral (no windup) and the
+/// derivative of the error.
+#[derive(Debug, Clone, Default)]
+pub struct Pid {
+    integral_ms: [f64; 3],
+    prev_error_m: Option<[f64; 3]>,
+}
+
+impl Pid {
+    /// Force (N) for wrist error `error_m` after `dt_s` since the last call.
+    pub fn force(&mut self, g: &PidGains, error_m: [f64; 3], dt_s: f64) -> [f64; 3] {
+        let mut f = [0.0; 3];
+        for i in 0..3 {
+            self.integral_ms[i] += error_m[i] * dt_s;
+            if g.ki_n_per_ms > 0.0 {
+                let lim = g.integral_limit_n / g.ki_n_per_ms;
+                self.integral_ms[i] = self.integral_ms[i].clamp(-lim, lim);
+            }
+            let de = match self.prev_error_m {
+                Some(p) if dt_s > 0.0 => (error_m[i] - p[i]) / dt_s,
+                _ => 0.0,
+            };
+            f[i] = g.kp_n_per_m * error_m[i]
+                + g.ki_n_per_ms * self.integral_ms[i]
+                + g.kd_ns_per_m * de;
+        }
+        self.prev_error_m = Some(error_m);
+        f
+    }
+
+    /// The integral term's force (N).
+    pub fn integral_force_n(&self, g: &PidGains) -> [f64; 3] {
+        self.integral_ms.map(|v| g.ki_n_per_ms * v)
+    }
+
+    pub fn reset(&mut self) {
+        *self = Pid::default();
+    }
+}
+
+/// Settings of the static controller.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControllerSettings {
+    pub pid: PidGains,
+    /// λ of the excitation solver (N²·m²). With 9 groups and 4 torques the unregularised
+    /// solution jumps between group combinations from one update to the next; λ = 50
+    /// (7 N·m per unit of u, against R columns of 10–70 N·m) smooths it, and the PID's
+    /// integral takes up the small bias (feasible share of the default arm's grid:
+    /// 13 % at λ = 1, 20 % at 50, 9 % at 200).
+    pub lambda_nm2: f64,
+    /// Per-group ceilings of u (comfort and safety); empty means 1 for every group.
+    #[serde(default)]
+    pub u_max: Vec<f64>,
+}
+
+impl Default for ControllerSettings {
+    fn default() -> Self {
+        ControllerSettings {
+            pid: PidGains::default(),
+            lambda_nm2: 50.0,
+            u_max: Vec::new(),
+        }
+    }
+}
+
+/// What the controller aims at: the wrist position and the configuration that holds it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Goal {
+    pub wrist_m: [f64; 3],
+    pub config_rad: ConfigAngles,
+}
+
+/// One stimulation update's output.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Update {
+    /// Excitation per stimulated group.
+    pub u: Vec<f64>,
+    /// R̂ u − τ_d (N·m): what the muscles cannot supply.
+    pub residual_nm: [f64; 4],
+    /// ‖wrist_goal − wrist‖ (m).
+    pub wrist_error_m: f64,
+    /// The PID force (N).
+    pub pid_force_n: [f64; 3],
+}
+
+/// The static controller with its state (the PID) and work buffers.
+#[derive(Debug, Clone)]
+pub struct StaticController<'k> {
+    knowledge: &'k ArmKnowledge,
+    settings: ControllerSettings,
+    pid: Pid,
+    solver: ExcitationSolver,
+    r: DMatrix<f64>,
+    tau: DVector<f64>,
+    u_max: DVector<f64>,
+}
+
+impl<'k> StaticController<'k> {
+    pub fn new(
+        knowledge: &'k ArmKnowledge,
+        settings: ControllerSettings,
+    ) -> Result<StaticController<'k>, ControlError> {
+        settings.pid.validate()?;
+        if !(settings.lambda_nm2.is_finite() && settings.lambda_nm2 >= 0.0) {
+            return Err(invalid("lambda_nm2", "must be finite and ≥ 0"));
+        }
+        let m = knowledge.ngroups();
+        let u_max = if settings.u_max.is_empty() {
+            DVector::from_element(m, 1.0)
+        } else if settings.u_max.len() == m {
+            DVector::from_column_slice(&settings.u_max)
+        } else {
+            return Err(invalid(
+                "u_max",
+                format!("{} values for {m} groups", settings.u_max.len()),
+            ));
+        };
+        Ok(StaticController {
+            knowledge,
+            settings,
+            pid: Pid::default(),
+            solver: ExcitationSolver::new(),
+            r: DMatrix::zeros(4, m),
+            tau: DVector::zeros(4),
+            u_max,
+        })
+    }
+
+    pub fn knowledge(&self) -> &ArmKnowledge {
+        self.knowledge
+    }
+
+    pub fn reset(&mut self) {
+        self.pid.reset();
+    }
+
+    /// Change the per-group ceilings (fatigue, comfort, the EMG layer).
+    pub fn set_u_max(&mut self, u_max: &[f64]) -> Result<(), ControlError> {
+        if u_max.len() != self.u_max.len() {
+            return Err(invalid(
+                "u_max",
+                format!("{} values for {} groups", u_max.len(), self.u_max.len()),
+            ));
+        }
+        self.u_max.copy_from_slice(u_max);
+        Ok(())
+    }
+
+    /// One update at joint angles `q` toward `goal`, `dt_s` after the previous one.
+    pub fn update(
+        &mut self,
+        plant: &Plant,
+        q: &[f64],
+        goal: &Goal,
+        dt_s: f64,
+    ) -> Result<Update, ControlError> {
+        let wrist = plant.wrist_position(q);
+        let e = [0, 1, 2].map(|i| goal.wrist_m[i] - wrist[i]);
+        let f = self.pid.force(&self.settings.pid, e, dt_s);
+        let j = load_point_jacobian(plant, q);
+        let p = self.knowledge.passive.predict_mean(&goal.config_rad);
+        let c = config_angles(plant, q);
+        let kq = self.settings.pid.config_kp_nm_per_rad;
+        for k in 0..4 {
+            self.tau[k] = p[k]
+                + (0..3).map(|i| j[(i, k)] * f[i]).sum::<f64>()
+                + kq * (goal.config_rad[k] - c[k]);
+        }
+        for (g, model) in self.knowledge.muscles.iter().enumerate() {
+            let r = model.predict_mean(&goal.config_rad);
+            for k in 0..4 {
+                self.r[(k, g)] = r[k];
+            }
+        }
+        let sol = self
+            .solver
+            .solve(&self.r, &self.tau, self.settings.lambda_nm2, &self.u_max)?;
+        Ok(Update {
+            u: sol.u.iter().copied().collect(),
+            residual_nm: [0, 1, 2, 3].map(|k| sol.residual_nm[k]),
+            wrist_error_m: (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt(),
+            pid_force_n: f,
+        })
+    }
+}
+
+/// The configuration angles of a plant state's joint angles.
+pub fn goal_at(plant: &Plant, q: &[f64]) -> Goal {
+    Goal {
+        wrist_m: plant.wrist_position(q),
+        config_rad: config_angles(plant, q),
+    }
+}
+
+/// Settings of a closed-loop run of plant and controller.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LoopSettings {
+    /// Plant step (s); §6.2 uses 3 ms.
+    pub h_s: f64,
+    /// Stimulation update rate (Hz); held between updates (§6.2: 13.3 to 50 Hz).
+    pub update_hz: f64,
+    /// Steps at the start with the auxiliary stabilising hand force (§6.1: 100).
+    pub aux_steps: usize,
+    /// Gains of that force, a PI toward the first goal (Table 5.2's 2000 and 100).
+    pub aux_kp_n_per_m: f64,
+    pub aux_ki_n_per_ms: f64,
+}
+
+impl Default for LoopSettings {
+    fn default() -> Self {
+        LoopSettings {
+            h_s: 0.003,
+            update_hz: 30.0,
+            aux_steps: 100,
+            aux_kp_n_per_m: 2000.0,
+            aux_ki_n_per_ms: 100.0,
+        }
+    }
+}
+
+impl LoopSettings {
+    pub fn validate(&self) -> Result<(), ControlError> {
+        if !(self.h_s > 0.0 && self.h_s <= 0.01) {
+            return Err(invalid(
+                "h_s",
+                format!("{}: must be in (0, 0.01] s", self.h_s),
+            ));
+        }
+        if !(self.update_hz.is_finite() && self.update_hz > 0.0 && self.update_hz <= 1.0 / self.h_s)
+        {
+            return Err(invalid(
+                "update_hz",
+                format!("{}: must be in (0, 1/h_s]", self.update_hz),
+            ));
+        }
+        for (field, v) in [
+            ("aux_kp_n_per_m", self.aux_kp_n_per_m),
+            ("aux_ki_n_per_ms", self.aux_ki_n_per_ms),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(invalid(field, "must be finite and ≥ 0"));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Plant and controller stepped together: stimulation recomputed at `update_hz` and held
+/// in between, the auxiliary hand force during the first steps, and the stimulation
+/// bookkeeping of the metrics (∫u dt, the largest change per update).
+pub struct ClosedLoop<'p, 'k> {
+    pub plant: &'p Plant,
+    pub controller: StaticController<'k>,
+    pub stepper: Stepper,
+    pub settings: LoopSettings,
+    /// Time since the start (s).
+    pub t_s: f64,
+    steps: usize,
+    next_update_s: f64,
+    last_update_s: Option<f64>,
+    /// Group excitations in force.
+    pub u: Vec<f64>,
+    u_elements: Vec<f64>,
+    aux_integral: [f64; 3],
+    aux_goal_m: Option<[f64; 3]>,
+    /// ∫u dt per group (s).
+    pub stimulation_s: Vec<f64>,
+    /// Largest |Δu| of any group at one update.
+    pub max_du: f64,
+    /// Times of the updates so far (s).
+    pub update_times_s: Vec<f64>,
+    /// The latest update.
+    pub last: Option<Update>,
+}
+
+impl<'p, 'k> ClosedLoop<'p, 'k> {
+    pub fn new(
+        plant: &'p Plant,
+        controller: StaticController<'k>,
+        x0: Vec<f64>,
+        settings: LoopSettings,
+    ) -> Result<ClosedLoop<'p, 'k>, ControlError> {
+        settings.validate()?;
+        let m = controller.knowledge().ngroups();
+        let stepper = Stepper::new(plant, x0, settings.h_s)?;
+        Ok(ClosedLoop {
+            plant,
+            controller,
+            stepper,
+            settings,
+            t_s: 0.0,
+            steps: 0,
+            next_update_s: 0.0,
+            last_update_s: None,
+            u: vec![0.0; m],
+            u_elements: vec![0.0; plant.nmus()],
+            aux_integral: [0.0; 3],
+            aux_goal_m: None,
+            stimulation_s: vec![0.0; m],
+            max_du: 0.0,
+            update_times_s: Vec::new(),
+            last: None,
+        })
+    }
+
+    pub fn q(&self) -> &[f64] {
+        &self.stepper.x[..self.plant.ndof()]
+    }
+
+    pub fn wrist_m(&self) -> [f64; 3] {
+        self.plant.wrist_position(self.q())
+    }
+
+    /// Advance one plant step toward `goal`, updating the stimulation when it is due.
+    pub fn step(&mut self, goal: &Goal) -> Result<(), ControlError> {
+        let h = self.settings.h_s;
+        // Half a step of slack, so that a period that is a whole number of steps is kept
+        // exactly despite round-off in t.
+        if self.t_s + 0.5 * h >= self.next_update_s {
+            let dt = self.last_update_s.map_or(0.0, |t| self.t_s - t);
+            let q = self.stepper.x[..self.plant.ndof()].to_vec();
+            let up = self.controller.update(self.plant, &q, goal, dt)?;
+            for (old, new) in self.u.iter().zip(&up.u) {
+                self.max_du = self.max_du.max((new - old).abs());
+            }
+            self.u.copy_from_slice(&up.u);
+            self.controller
+                .knowledge()
+                .element_excitations(&self.u, &mut self.u_elements);
+            self.update_times_s.push(self.t_s);
+            self.last_update_s = Some(self.t_s);
+            self.next_update_s += 1.0 / self.settings.update_hz;
+            self.last = Some(up);
+        }
+        let mut loads = Loads::default();
+        if self.steps < self.settings.aux_steps {
+            let aim = *self.aux_goal_m.get_or_insert(goal.wrist_m);
+            let w = self.wrist_m();
+            for i in 0..3 {
+                let e = aim[i] - w[i];
+                self.aux_integral[i] += e * h;
+                loads.hand_force_n[i] = self.settings.aux_kp_n_per_m * e
+                    + self.settings.aux_ki_n_per_ms * self.aux_integral[i];
+            }
+        }
+        self.stepper.step(self.plant, &self.u_elements, &loads)?;
+        for (s, u) in self.stimulation_s.iter_mut().zip(&self.u) {
+            *s += u * h;
+        }
+        self.steps += 1;
+        self.t_s = self.steps as f64 * h;
+        Ok(())
+    }
+}

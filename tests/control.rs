@@ -1,0 +1,195 @@
+//! The static controller, the closed loop, the feasibility map and the follower on the
+//! default arm, with an identification of it as the controller's knowledge.
+
+use fesarm::control::feasibility::{FeasibilitySettings, build_map, hold_error};
+use fesarm::control::follower::{FollowerSettings, reach};
+use fesarm::control::statics::{ClosedLoop, LoopSettings, Pid, PidGains};
+use fesarm::control::{ArmKnowledge, ControlError, ControllerSettings, StaticController};
+use fesarm::ident::gp::FitOptions;
+use fesarm::ident::identify::{self, IdentSettings, Identified};
+use fesarm::model::default_arm::default_model;
+use fesarm::sim::Plant;
+use std::sync::OnceLock;
+
+fn plant() -> Plant {
+    Plant::new(default_model()).unwrap()
+}
+
+/// The full 64-target protocol with the 9 Schearer channels, once for all tests.
+fn identified() -> &'static Identified {
+    static ID: OnceLock<Identified> = OnceLock::new();
+    ID.get_or_init(|| {
+        let plant = plant();
+        let groups = identify::stim_groups(plant.model(), &[]).unwrap();
+        let settings = IdentSettings::default();
+        let data = identify::collect(&plant, &settings, &groups, &|_, _| {}).unwrap();
+        identify::fit(
+            plant.model(),
+            &settings,
+            &groups,
+            data,
+            &FitOptions::default(),
+            None,
+        )
+        .unwrap()
+    })
+}
+
+fn small_map_settings() -> FeasibilitySettings {
+    let mut s = FeasibilitySettings::default();
+    s.grid.counts = [6, 5, 4];
+    s
+}
+
+#[test]
+fn pid_integral_is_clamped_against_windup() {
+    let gains = PidGains::default();
+    let mut pid = Pid::default();
+    for _ in 0..1000 {
+        pid.force(&gains, [1.0, -1.0, 0.5], 0.033);
+    }
+    let fi = pid.integral_force_n(&gains);
+    for v in fi {
+        assert!(
+            v.abs() <= gains.integral_limit_n + 1e-9,
+            "integral force {v} N"
+        );
+    }
+    assert!((fi[0] - gains.integral_limit_n).abs() < 1e-9, "{fi:?}");
+    // Unwinds as soon as the error changes sign: no stored excess.
+    let f = pid.force(&gains, [-0.01, 0.0, 0.0], 0.033);
+    assert!(f[0] < gains.integral_limit_n);
+}
+
+#[test]
+fn stimulation_changes_only_at_the_update_rate() {
+    let plant = plant();
+    let id = identified();
+    let k = ArmKnowledge::new(id, &plant).unwrap();
+    let sample = id.data.training.iter().find(|s| s.flag.is_none()).unwrap();
+    let goal = fesarm::control::statics::goal_at(&plant, &sample.q_rad);
+    for hz in [13.3, 30.0, 50.0] {
+        let ctl = StaticController::new(&k, ControllerSettings::default()).unwrap();
+        let settings = LoopSettings {
+            update_hz: hz,
+            ..LoopSettings::default()
+        };
+        let h = settings.h_s;
+        let mut lp =
+            ClosedLoop::new(&plant, ctl, plant.state_at(&sample.q_rad, true), settings).unwrap();
+        let mut changes = Vec::new();
+        let mut u_prev = lp.u.clone();
+        for _ in 0..667 {
+            let n = lp.update_times_s.len();
+            lp.step(&goal).unwrap();
+            if lp.u != u_prev {
+                assert!(lp.update_times_s.len() > n, "u changed between updates");
+                changes.push(lp.t_s);
+            }
+            u_prev = lp.u.clone();
+        }
+        let duration = 667.0 * h;
+        let expected = (duration * hz).ceil() as usize;
+        let updates = lp.update_times_s.len();
+        assert!(
+            updates.abs_diff(expected) <= 1,
+            "{hz} Hz: {updates} updates in {duration} s"
+        );
+        for w in lp.update_times_s.windows(2) {
+            let dt = w[1] - w[0];
+            assert!((dt - 1.0 / hz).abs() <= h + 1e-9, "{hz} Hz: interval {dt}");
+        }
+        assert!(!changes.is_empty());
+    }
+}
+
+#[test]
+fn the_static_controller_holds_where_the_relaxed_arm_falls() {
+    let plant = plant();
+    let id = identified();
+    let k = ArmKnowledge::new(id, &plant).unwrap();
+    let settings = small_map_settings();
+    let map = build_map(&plant, id, &k, &settings, &|_, _| {}).unwrap();
+    let feasible: Vec<_> = map.feasible().collect();
+    assert!(
+        feasible.len() >= 5,
+        "only {} of {} points feasible",
+        feasible.len(),
+        map.points.len()
+    );
+    for (_, p) in &feasible {
+        assert!(p.hold_error_m.is_some_and(|e| e <= settings.tolerance_m));
+    }
+    // The same holds with stimulation off: the arm leaves the target.
+    let (_, p) = feasible[0];
+    let off = FeasibilitySettings {
+        controller: ControllerSettings {
+            u_max: vec![0.0; k.ngroups()],
+            ..ControllerSettings::default()
+        },
+        ..settings.clone()
+    };
+    let relaxed = hold_error(&plant, &k, &p.q_rad, &p.goal(), &off).unwrap();
+    let held = hold_error(&plant, &k, &p.q_rad, &p.goal(), &settings).unwrap();
+    assert!(held <= 0.02, "held {held} m");
+    assert!(
+        relaxed > 2.0 * held && relaxed > 0.03,
+        "relaxed {relaxed} m, held {held} m"
+    );
+    // JSON round trip.
+    let back = fesarm::control::feasibility::FeasibilityMap::from_json(&map.to_json()).unwrap();
+    assert_eq!(back, map);
+}
+
+#[test]
+fn bad_control_inputs_are_errors() {
+    let plant = plant();
+    let id = identified();
+    let k = ArmKnowledge::new(id, &plant).unwrap();
+    // An identification of another model.
+    let mut other = default_model();
+    other.name.push_str("-other");
+    let other = Plant::new(other).unwrap();
+    assert!(matches!(
+        ArmKnowledge::new(id, &other),
+        Err(ControlError::Ident(identify::IdentError::WrongModel { .. }))
+    ));
+    let settings = small_map_settings();
+    let map = build_map(&plant, id, &k, &settings, &|_, _| {}).unwrap();
+    let follow = FollowerSettings::default();
+    let (start, p) = map.feasible().next().unwrap();
+    let target = p.wrist_m;
+    // An unreachable target.
+    assert!(matches!(
+        reach(&plant, &k, &map, start, [1.0, 1.0, 1.0], &follow),
+        Err(ControlError::Unreachable { .. })
+    ));
+    // An infeasible start, and one that does not exist.
+    let infeasible = map.points.iter().position(|p| !p.feasible).unwrap();
+    for s in [infeasible, map.points.len() + 3] {
+        assert!(matches!(
+            reach(&plant, &k, &map, s, target, &follow),
+            Err(ControlError::InfeasibleStart { .. })
+        ));
+    }
+    // A map built with another identification.
+    let mut foreign = map.clone();
+    foreign.ident_hash = "0000000000000000".into();
+    assert!(matches!(
+        reach(&plant, &k, &foreign, start, target, &follow),
+        Err(ControlError::WrongFeasibilityMap { .. })
+    ));
+    // Bad settings name their field.
+    let bad = ControllerSettings {
+        lambda_nm2: f64::NAN,
+        ..ControllerSettings::default()
+    };
+    let err = StaticController::new(&k, bad).unwrap_err().to_string();
+    assert!(err.contains("lambda_nm2"), "{err}");
+    let bad = ControllerSettings {
+        u_max: vec![1.0; 3],
+        ..ControllerSettings::default()
+    };
+    assert!(StaticController::new(&k, bad).is_err());
+    assert!(fesarm::control::feasibility::FeasibilityMap::from_json("{\"schema\": 1}").is_err());
+}
