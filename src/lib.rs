@@ -2,10 +2,12 @@
 //! FES control for stroke rehabilitation research.
 //!
 //! See `ARCHITECTURE.md` for the map of modules. The core (`model`, `sim`, `ident`,
-//! `control`) is pure and synchronous; the shell (`cli`) does the file I/O.
+//! `control`, `emg`, `stim`) is pure and synchronous; the shell (`cli`) does the file I/O.
 
 pub mod cli;
 pub mod control;
+pub mod emg;
 pub mod ident;
 pub mod model;
 pub mod sim;
+pub mod stim;
