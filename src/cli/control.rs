@@ -205,6 +205,9 @@ pub fn run(cmd: ControlCommand) -> Result<(), CliError> {
                             .map_or("-".into(), |t| format!("{t:.2} s")),
                         if r.success { "yes" } else { "no" }
                     );
+                    if let Some(f) = &r.fault {
+                        println!("       fault: {f}");
+                    }
                 }
                 println!(
                     "median final error {:.1} mm, median path RMS {:.1} mm, success {:.0} %",

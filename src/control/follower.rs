@@ -10,8 +10,8 @@
 use super::feasibility::FeasibilityMap;
 use super::path::{FeasibleSet, PathOptions, PathStart};
 use super::statics::{
-    ArmKnowledge, ClosedLoop, ControlError, ControllerSettings, LoopSettings, StaticController,
-    invalid,
+    ArmKnowledge, ClosedLoop, ControlError, ControllerSettings, Goal, LoopSettings,
+    StaticController, invalid,
 };
 use crate::sim::Plant;
 use serde::{Deserialize, Serialize};
@@ -30,6 +30,8 @@ pub struct FollowerSettings {
     pub path: PathOptions,
     /// Time on each waypoint (s); Wolf & Schearer use 1.3 s.
     pub time_switch_s: f64,
+    /// Time over which the goal glides from one waypoint to the next (s); 0 jumps.
+    pub goal_ramp_s: f64,
     /// Extra periods for a waypoint missed at its switch.
     pub retries: usize,
     pub on_miss: OnMiss,
@@ -48,6 +50,7 @@ impl Default for FollowerSettings {
                 ..PathOptions::default()
             },
             time_switch_s: 1.3,
+            goal_ramp_s: 0.0,
             retries: 2,
             on_miss: OnMiss::MoveOn,
             tolerance_m: 0.02,
@@ -61,6 +64,9 @@ impl FollowerSettings {
     pub fn validate(&self) -> Result<(), ControlError> {
         if !(self.time_switch_s > 0.0 && self.time_switch_s <= 60.0) {
             return Err(invalid("time_switch_s", "must be in (0, 60] s"));
+        }
+        if !(self.goal_ramp_s >= 0.0 && self.goal_ramp_s <= self.time_switch_s) {
+            return Err(invalid("goal_ramp_s", "must be in [0, time_switch_s]"));
         }
         if self.retries > 100 {
             return Err(invalid("retries", "at most 100"));
@@ -169,11 +175,29 @@ pub fn reach(
     let mut k = if last == 0 { 0 } else { 1 };
     'waypoints: loop {
         let goal = points[k].goal();
+        let from = points[k.saturating_sub(1)].goal();
+        let ramp_steps = (settings.goal_ramp_s / h).round() as usize;
         let mut tries = 0;
         loop {
-            for _ in 0..period_steps {
+            for step in 0..period_steps {
                 let updates = lp.update_times_s.len();
-                if let Err(e) = lp.step(&goal) {
+                // The goal glides from the previous waypoint over the first `goal_ramp_s`
+                // (smoothstep), so that a switch is not a step in q_d.
+                let aim = if tries == 0 && step < ramp_steps {
+                    let r = step as f64 / ramp_steps as f64;
+                    let w = r * r * (3.0 - 2.0 * r);
+                    Goal {
+                        wrist_m: std::array::from_fn(|i| {
+                            from.wrist_m[i] + w * (goal.wrist_m[i] - from.wrist_m[i])
+                        }),
+                        config_rad: std::array::from_fn(|i| {
+                            from.config_rad[i] + w * (goal.config_rad[i] - from.config_rad[i])
+                        }),
+                    }
+                } else {
+                    goal
+                };
+                if let Err(e) = lp.step(&aim) {
                     fault = Some(e.to_string());
                     break 'waypoints;
                 }
