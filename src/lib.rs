@@ -9,5 +9,6 @@ pub mod control;
 pub mod emg;
 pub mod ident;
 pub mod model;
+pub mod rng;
 pub mod sim;
 pub mod stim;

@@ -318,26 +318,6 @@ pub fn summarise(results: &[ReachResult], group_names: &[String]) -> ReachSummar
     }
 }
 
-/// A small seeded generator (SplitMix64, Steele et al. 2014) for choosing random starts
-/// reproducibly.
-#[derive(Debug, Clone)]
-pub struct SplitMix64(pub u64);
-
-impl SplitMix64 {
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in 0..n (n > 0).
-    pub fn below(&mut self, n: usize) -> usize {
-        ((self.next_u64() >> 11) as f64 / (1u64 << 53) as f64 * n as f64) as usize % n.max(1)
-    }
-}
-
 /// `count` random feasible starts at least `min_distance_m` from `target_m` from which a
 /// path to the target exists (the feasible set need not be connected), seeded.
 pub fn random_starts(
@@ -376,6 +356,6 @@ pub fn random_starts(
             ),
         ));
     }
-    let mut rng = SplitMix64(seed);
+    let mut rng = crate::rng::SplitMix64(seed);
     Ok((0..count).map(|_| pool[rng.below(pool.len())]).collect())
 }

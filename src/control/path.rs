@@ -514,27 +514,14 @@ mod tests {
     use super::*;
     use std::collections::HashSet;
 
-    /// splitmix64: a tiny seeded generator for the tests.
-    struct Rng(u64);
+    use crate::rng::SplitMix64 as Rng;
 
-    impl Rng {
-        fn next_u64(&mut self) -> u64 {
-            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^ (z >> 31)
-        }
-        fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
-            lo + (hi - lo) * ((self.next_u64() >> 11) as f64 / (1u64 << 53) as f64)
-        }
-        fn point(&mut self, lo: f64, hi: f64) -> [f64; 3] {
-            [
-                self.uniform(lo, hi),
-                self.uniform(lo, hi),
-                self.uniform(lo, hi),
-            ]
-        }
+    fn point(rng: &mut Rng, lo: f64, hi: f64) -> [f64; 3] {
+        [
+            rng.uniform(lo, hi),
+            rng.uniform(lo, hi),
+            rng.uniform(lo, hi),
+        ]
     }
 
     /// A cubic grid of n³ points with the given spacing (m), starting at `origin`.
@@ -614,7 +601,7 @@ mod tests {
         };
         let mut rng = Rng(11);
         for _ in 0..100 {
-            let start = PathStart::Position(rng.point(-0.12, 0.12));
+            let start = PathStart::Position(point(&mut rng, -0.12, 0.12));
             let target = points[(rng.next_u64() % points.len() as u64) as usize];
             let p = set
                 .find_path(start, target, &opts)
@@ -722,14 +709,14 @@ mod tests {
         let mut unreachable = 0;
         for trial in 0..40 {
             let n = 200 + (rng.next_u64() % 1800) as usize;
-            let points: Vec<[f64; 3]> = (0..n).map(|_| rng.point(-0.15, 0.15)).collect();
+            let points: Vec<[f64; 3]> = (0..n).map(|_| point(&mut rng, -0.15, 0.15)).collect();
             let set = FeasibleSet::new(&points).expect("valid");
             let opts = PathOptions {
                 neighbours: [1, 5, 200][trial % 3],
                 ..PathOptions::default()
             };
             for _ in 0..10 {
-                let target = rng.point(-0.2, 0.2);
+                let target = point(&mut rng, -0.2, 0.2);
                 let start = PathStart::Index((rng.next_u64() % n as u64) as usize);
                 match set.find_path(start, target, &opts) {
                     Ok(p) => {
@@ -755,7 +742,7 @@ mod tests {
     fn kd_tree_matches_brute_force() {
         let mut rng = Rng(13);
         for n in [1, 5, 8, 9, 17, 300] {
-            let mut points: Vec<[f64; 3]> = (0..n).map(|_| rng.point(0.0, 1.0)).collect();
+            let mut points: Vec<[f64; 3]> = (0..n).map(|_| point(&mut rng, 0.0, 1.0)).collect();
             if n > 10 {
                 // Duplicates and a flat layer exercise ties.
                 points[3] = points[4];
@@ -765,7 +752,7 @@ mod tests {
             }
             let tree = KdTree::build(&points);
             for _ in 0..50 {
-                let q = rng.point(-0.2, 1.2);
+                let q = point(&mut rng, -0.2, 1.2);
                 let k = 1 + (rng.next_u64() % 20) as usize;
                 let lo = rng.uniform(0.0, 0.3);
                 let (min2, max2) = (lo * lo, (lo + 0.4) * (lo + 0.4));
