@@ -32,6 +32,18 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// One stimulation update of the static controller (GP means of every model, the
+    /// hand Jacobian, the PID and the BVLS solve), median µs over the identification's
+    /// postures; the baseline is the Schearer lab's excitation step on the same R and τ_d
+    /// (regularised normal equations, then clamping to [0, 1]).
+    Control {
+        #[arg(long, default_value = "default")]
+        model: String,
+        #[arg(long)]
+        ident: std::path::PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
     /// GP fits of every model of an identification on one core (median of repeats), and
     /// the predicted means of all models at one configuration; the baseline fits
     /// independent hyperparameters per output (GPML-style).
@@ -64,7 +76,84 @@ pub fn run(cmd: BenchCommand) -> Result<(), CliError> {
             repeats,
             json,
         } => gp(&ident, repeats, json),
+        BenchCommand::Control { model, ident, json } => control(&model, &ident, json),
     }
+}
+
+fn control(model: &str, ident: &std::path::Path, json: bool) -> Result<(), CliError> {
+    use crate::control::statics::goal_at;
+    use crate::control::{ArmKnowledge, ControllerSettings, StaticController};
+    use crate::ident::identify::Identified;
+    use nalgebra::{DMatrix, DVector};
+    let plant = super::load_plant(model)?;
+    let id = Identified::from_json(&super::io::read_text(ident)?)?;
+    let k = ArmKnowledge::new(&id, &plant)?;
+    let postures: Vec<Vec<f64>> = id
+        .data
+        .training
+        .iter()
+        .filter(|s| s.flag.is_none() && s.q_rad.len() == plant.ndof())
+        .map(|s| s.q_rad.clone())
+        .collect();
+    if postures.is_empty() {
+        return Err(CliError::Usage(
+            "the identification has no usable posture".into(),
+        ));
+    }
+    let mut ctl = StaticController::new(&k, ControllerSettings::default())?;
+    // The plant 5 mm off each posture's goal, so that the PID acts.
+    let cases: Vec<(Vec<f64>, crate::control::Goal)> = postures
+        .iter()
+        .map(|q| {
+            let goal = goal_at(&plant, q);
+            let mut q_off = q.clone();
+            q_off[plant.elbow_dof()] += 0.02;
+            (q_off, goal)
+        })
+        .collect();
+    let reps = 200;
+    let mut per_update = Vec::new();
+    let mut base = Vec::new();
+    let m = k.ngroups();
+    for _ in 0..reps {
+        let t0 = Instant::now();
+        for (q, goal) in &cases {
+            std::hint::black_box(ctl.update(&plant, q, goal, 1.0 / 30.0)?);
+        }
+        per_update.push(t0.elapsed().as_secs_f64() * 1e6 / cases.len() as f64);
+        // Baseline: the same R̂ and p̂, then (RᵀR + I) α = Rᵀτ and clamping.
+        let t0 = Instant::now();
+        for (_, goal) in &cases {
+            let p = k.passive.predict_mean(&goal.config_rad);
+            let r = DMatrix::from_fn(4, m, |row, g| {
+                k.muscles[g].predict_mean(&goal.config_rad)[row]
+            });
+            let tau = DVector::from_column_slice(&p);
+            let a = r.transpose() * &r + DMatrix::identity(m, m);
+            let alpha = a
+                .cholesky()
+                .map(|c| c.solve(&(r.transpose() * tau)))
+                .unwrap_or_else(|| DVector::zeros(m));
+            std::hint::black_box(alpha.map(|v| v.clamp(0.0, 1.0)));
+        }
+        base.push(t0.elapsed().as_secs_f64() * 1e6 / cases.len() as f64);
+    }
+    let update_us = median(&mut per_update);
+    let base_us = median(&mut base);
+    report(
+        json,
+        serde_json::json!({
+            "model": plant.model().name, "groups": m, "postures": cases.len(),
+            "update_median_us": update_us, "clamped_baseline_median_us": base_us,
+            "ratio_to_baseline": update_us / base_us,
+        }),
+        format!(
+            "one control update ({m} groups): {update_us:.1} µs median over {} postures; clamped normal-equations baseline {base_us:.1} µs ({:.2}×)",
+            cases.len(),
+            update_us / base_us
+        ),
+    );
+    Ok(())
 }
 
 fn median(v: &mut [f64]) -> f64 {
