@@ -162,18 +162,9 @@ pub fn run(cmd: ControlCommand) -> Result<(), CliError> {
                 )?
             } else {
                 let p = parse_xyz("from", &from)?;
-                let (i, _) = map
-                    .feasible()
-                    .map(|(i, q)| {
-                        (
-                            i,
-                            (0..3).map(|k| (q.wrist_m[k] - p[k]).powi(2)).sum::<f64>(),
-                        )
-                    })
-                    .min_by(|a, b| a.1.total_cmp(&b.1))
-                    .ok_or_else(|| {
-                        CliError::Usage("the feasibility map has no feasible point".into())
-                    })?;
+                let (indices, set) = map.feasible_set()?;
+                let (k, _) = set.nearest(p).map_err(crate::control::ControlError::from)?;
+                let i = indices[k];
                 vec![i]
             };
             let mut settings = FollowerSettings::default();

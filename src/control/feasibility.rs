@@ -10,6 +10,7 @@
 //! result in grid order.
 
 use super::ik::wrist_ik;
+use super::path::FeasibleSet;
 use super::statics::{
     ArmKnowledge, ClosedLoop, ControlError, ControllerSettings, Goal, LoopSettings,
     StaticController, invalid,
@@ -18,6 +19,7 @@ use crate::ident::config::config_angles;
 use crate::ident::identify::Identified;
 use crate::ident::targets::GridSpec;
 use crate::sim::Plant;
+use crate::sim::kinematics::distance_m;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -148,6 +150,13 @@ impl FeasibilityMap {
     pub fn feasible(&self) -> impl Iterator<Item = (usize, &FeasiblePoint)> {
         self.points.iter().enumerate().filter(|(_, p)| p.feasible)
     }
+
+    /// The feasible points as a planning set, with each one's index in `points`.
+    pub fn feasible_set(&self) -> Result<(Vec<usize>, FeasibleSet), ControlError> {
+        let indices: Vec<usize> = self.feasible().map(|(i, _)| i).collect();
+        let wrists: Vec<[f64; 3]> = indices.iter().map(|&i| self.points[i].wrist_m).collect();
+        Ok((indices, FeasibleSet::new(&wrists)?))
+    }
 }
 
 /// Hold `goal` from rest at joint angles `q` for `hold_s`: the mean wrist error over the
@@ -233,10 +242,9 @@ fn try_point(
     seeds: &[(&[f64; 3], &[f64])],
     target_m: [f64; 3],
 ) -> FeasiblePoint {
-    let d2 = |a: &[f64; 3]| (0..3).map(|i| (a[i] - target_m[i]).powi(2)).sum::<f64>();
     let seed = seeds
         .iter()
-        .min_by(|a, b| d2(a.0).total_cmp(&d2(b.0)))
+        .min_by(|a, b| distance_m(a.0, &target_m).total_cmp(&distance_m(b.0, &target_m)))
         .map(|s| s.1)
         .unwrap_or_default();
     let fail = |q: Vec<f64>, why: String| FeasiblePoint {

@@ -8,12 +8,13 @@
 //! then the follower moves on or, if so configured, stops.
 
 use super::feasibility::FeasibilityMap;
-use super::path::{FeasibleSet, PathOptions, PathStart};
+use super::path::{PathOptions, PathStart};
 use super::statics::{
     ArmKnowledge, ClosedLoop, ControlError, ControllerSettings, Goal, LoopSettings,
     StaticController, invalid,
 };
 use crate::sim::Plant;
+use crate::sim::kinematics::distance_m;
 use serde::{Deserialize, Serialize};
 
 /// What the follower does with a waypoint it cannot reach after its retries.
@@ -127,7 +128,7 @@ pub fn reach(
 ) -> Result<ReachResult, ControlError> {
     settings.validate()?;
     map.check(knowledge)?;
-    let feasible: Vec<usize> = map.feasible().map(|(i, _)| i).collect();
+    let (feasible, set) = map.feasible_set()?;
     let Some(start_pos) = feasible.iter().position(|&i| i == start) else {
         let start_m = map.points.get(start).map_or([f64::NAN; 3], |p| p.wrist_m);
         return Err(ControlError::InfeasibleStart {
@@ -138,13 +139,7 @@ pub fn reach(
             },
         });
     };
-    let set = FeasibleSet::new(
-        &feasible
-            .iter()
-            .map(|&i| map.points[i].wrist_m)
-            .collect::<Vec<_>>(),
-    )?;
-    let (nearest, miss) = set.nearest(target_m)?;
+    let (_, miss) = set.nearest(target_m)?;
     if miss > settings.tolerance_m {
         return Err(ControlError::Unreachable {
             target_m,
@@ -152,7 +147,6 @@ pub fn reach(
         });
     }
     let path = set.find_path(PathStart::Index(start_pos), target_m, &settings.path)?;
-    let _ = nearest;
     let points: Vec<&super::feasibility::FeasiblePoint> = path
         .indices
         .iter()
@@ -164,8 +158,6 @@ pub fn reach(
     let mut lp = ClosedLoop::new(plant, ctl, x0, settings.loop_settings.clone())?;
     let h = settings.loop_settings.h_s;
     let period_steps = (settings.time_switch_s / h).round().max(1.0) as usize;
-    let dist =
-        |a: [f64; 3], b: [f64; 3]| ((0..3).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>()).sqrt();
     let mut trace = Vec::new();
     let mut time_to_target = None;
     let mut stopped = false;
@@ -202,7 +194,7 @@ pub fn reach(
                     break 'waypoints;
                 }
                 let w = lp.wrist_m();
-                if time_to_target.is_none() && dist(w, target_m) <= settings.tolerance_m {
+                if time_to_target.is_none() && distance_m(&w, &target_m) <= settings.tolerance_m {
                     time_to_target = Some(lp.t_s);
                 }
                 if lp.update_times_s.len() > updates {
@@ -210,18 +202,19 @@ pub fn reach(
                         t_s: lp.t_s,
                         wrist_m: w,
                         waypoint: k,
-                        error_m: dist(w, goal.wrist_m),
+                        error_m: distance_m(&w, &goal.wrist_m),
                         u: lp.u.clone(),
                     });
                 }
             }
-            if dist(lp.wrist_m(), goal.wrist_m) <= settings.tolerance_m || tries >= settings.retries
+            if distance_m(&lp.wrist_m(), &goal.wrist_m) <= settings.tolerance_m
+                || tries >= settings.retries
             {
                 break;
             }
             tries += 1;
         }
-        let missed = dist(lp.wrist_m(), goal.wrist_m) > settings.tolerance_m;
+        let missed = distance_m(&lp.wrist_m(), &goal.wrist_m) > settings.tolerance_m;
         if k == last {
             break 'waypoints;
         }
@@ -232,11 +225,11 @@ pub fn reach(
         k += 1;
     }
     let final_error_m = trace.last().map_or_else(
-        || dist(lp.wrist_m(), target_m),
-        |p| dist(p.wrist_m, target_m),
+        || distance_m(&lp.wrist_m(), &target_m),
+        |p| distance_m(&p.wrist_m, &target_m),
     );
     let final_error_m = if fault.is_none() {
-        dist(lp.wrist_m(), target_m)
+        distance_m(&lp.wrist_m(), &target_m)
     } else {
         final_error_m
     };
@@ -328,19 +321,13 @@ pub fn random_starts(
     seed: u64,
     path: &PathOptions,
 ) -> Result<Vec<usize>, ControlError> {
-    let feasible: Vec<usize> = map.feasible().map(|(i, _)| i).collect();
-    let set = FeasibleSet::new(
-        &feasible
-            .iter()
-            .map(|&i| map.points[i].wrist_m)
-            .collect::<Vec<_>>(),
-    )?;
+    let (feasible, set) = map.feasible_set()?;
     let pool: Vec<usize> = feasible
         .iter()
         .enumerate()
         .filter(|&(_, &i)| {
             let p = map.points[i].wrist_m;
-            ((0..3).map(|k| (p[k] - target_m[k]).powi(2)).sum::<f64>()).sqrt() >= min_distance_m
+            distance_m(&p, &target_m) >= min_distance_m
         })
         .filter(|&(k, _)| {
             set.find_path(PathStart::Index(k), target_m, path)

@@ -43,6 +43,7 @@
 //! implicit in one array, bounded max-heap for the k best) is about a hundred lines and has
 //! no dependencies.
 
+use crate::sim::kinematics::distance_m as distance;
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
 
@@ -338,10 +339,6 @@ fn check_position(field: &'static str, p: &[f64; 3]) -> Result<(), PathError> {
 fn distance2(a: &[f64; 3], b: &[f64; 3]) -> f64 {
     let d = [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
     d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
-}
-
-fn distance(a: &[f64; 3], b: &[f64; 3]) -> f64 {
-    distance2(a, b).sqrt()
 }
 
 /// A neighbour found by a query, ordered by (squared distance, index) so that the heap's

@@ -16,6 +16,7 @@
 //! jump on the clavicular deltoid at h = 1 ms throws the DAS3 arm off the target.
 
 use super::config::{ConfigAngles, config_angles};
+use crate::sim::kinematics::distance_m;
 use crate::sim::{Loads, Plant, SimError, Stepper};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -218,13 +219,13 @@ fn hold_phase(
             for i in 0..5 {
                 config_sum[i] += c[i];
             }
-            err_sum += dist(goal, &wrist);
+            err_sum += distance_m(goal, &wrist);
         }
     }
     let w = window as f64;
     let q = stepper.x[..n].to_vec();
     let wrist_end = plant.wrist_position(&q);
-    let speed = dist(&wrist_end, &wrist_start) / (w * s.h_s);
+    let speed = distance_m(&wrist_end, &wrist_start) / (w * s.h_s);
     let config = config_sum.map(|c| c / w);
     let err = err_sum / w;
     let mut flag = None;
@@ -255,10 +256,6 @@ fn hold_phase(
         wrist_speed_mps: speed,
         flag,
     })
-}
-
-fn dist(a: &[f64; 3], b: &[f64; 3]) -> f64 {
-    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
 }
 
 fn failed_hold(plant: &Plant, why: String) -> Hold {

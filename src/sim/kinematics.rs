@@ -18,6 +18,11 @@ pub struct Pose {
     axis_start: Vec<usize>,
 }
 
+/// Euclidean distance between two points (m).
+pub fn distance_m(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
 impl Plant {
     /// Forward kinematics at q (velocities zero).
     pub fn pose(&self, q: &[f64]) -> Pose {

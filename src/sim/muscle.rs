@@ -65,9 +65,18 @@ impl CompiledPolynomial {
                     .ok_or_else(|| input_error("path.dofs", format!("unknown DoF `{d}`")))
             })
             .collect::<Result<Vec<_>, _>>()?;
+        Ok(CompiledPolynomial::from_terms(
+            dofs,
+            p.coefs.clone(),
+            &p.exponents,
+        ))
+    }
+
+    /// From DoF indices, coefficients and one exponent row per term (already validated).
+    fn from_terms(dofs: Vec<usize>, coefs: Vec<f64>, exponents: &[Vec<u8>]) -> CompiledPolynomial {
         let mut start = vec![0u32];
         let mut factors = Vec::new();
-        for row in &p.exponents {
+        for row in exponents {
             for (k, &e) in row.iter().enumerate() {
                 if e > 0 {
                     factors.push(Factor {
@@ -79,12 +88,12 @@ impl CompiledPolynomial {
             }
             start.push(factors.len() as u32);
         }
-        Ok(CompiledPolynomial {
+        CompiledPolynomial {
             dofs,
-            coefs: p.coefs.clone(),
+            coefs,
             start,
             factors,
-        })
+        }
     }
 
     pub fn nlocal(&self) -> usize {
@@ -683,26 +692,7 @@ mod tests {
     #[test]
     fn path_table_matches_polynomials() {
         let poly = |dofs: Vec<usize>, coefs: Vec<f64>, exps: Vec<Vec<u8>>| {
-            let mut start = vec![0u32];
-            let mut factors = Vec::new();
-            for row in &exps {
-                for (k, &e) in row.iter().enumerate() {
-                    if e > 0 {
-                        factors.push(Factor {
-                            local: k as u8,
-                            dof: dofs[k] as u16,
-                            exp: e,
-                        });
-                    }
-                }
-                start.push(factors.len() as u32);
-            }
-            CompiledPolynomial {
-                dofs,
-                coefs,
-                start,
-                factors,
-            }
+            CompiledPolynomial::from_terms(dofs, coefs, &exps)
         };
         let p0 = poly(
             vec![0, 2],
