@@ -9,6 +9,7 @@ pub mod control;
 pub mod emg;
 pub mod ident;
 pub mod model;
+pub mod physio;
 pub mod rng;
 pub mod sim;
 pub mod stim;

@@ -23,6 +23,7 @@ pub mod outputs;
 pub mod scenario;
 pub mod spatial;
 pub mod stepper;
+pub mod strength;
 
 use crate::model::{Model, ModelError};
 pub use dynamics::Jacobians;
