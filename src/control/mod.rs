@@ -12,7 +12,10 @@
 //! * [`ik`]: wrist inverse kinematics for the controller's goals.
 //! * [`feasibility`]: the map of wrist positions the static controller can hold (§6.1).
 //! * [`follower`]: quasi-static path following at the stimulation rate (§6.2) and its metrics.
+//! * [`assist`]: the EMG-influenced layer (§6.3), stimulation only for what the patient's
+//!   own effort lacks.
 
+pub mod assist;
 pub mod feasibility;
 pub mod follower;
 pub mod ik;

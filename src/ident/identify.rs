@@ -7,7 +7,7 @@
 use super::config::{ConfigAngles, hand_force_torques};
 use super::gp::{FitOptions, GpError, HyperFit, N_OUT, TorqueModel, TorqueModelData, Variant};
 use super::protocol::{ProtocolSettings, TargetRecord, run_protocol};
-use super::targets::{GridSpec, TargetError, shoulder_offset};
+use super::targets::{GridSpec, TargetError, shoulder_offset, spread_subset};
 use crate::model::Model;
 use crate::sim::{Plant, SimError};
 use rayon::prelude::*;
@@ -175,6 +175,10 @@ pub struct IdentSettings {
     pub grid: GridSpec,
     /// Held-out targets per axis (3 → 27).
     pub held_out_per_axis: usize,
+    /// Run only this many of the grid's targets, spread over it
+    /// ([`super::targets::spread_subset`]): the reduced protocol of a re-identification.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub training_subset: Option<usize>,
 }
 
 impl Default for IdentSettings {
@@ -183,6 +187,7 @@ impl Default for IdentSettings {
             protocol: ProtocolSettings::default(),
             grid: GridSpec::default(),
             held_out_per_axis: 3,
+            training_subset: None,
         }
     }
 }
@@ -208,7 +213,10 @@ pub fn collect(
     let eq = plant.passive_equilibrium(None)?;
     let n = plant.ndof();
     let offset = shoulder_offset(plant.shoulder_position(&eq.x[..n]));
-    let train = settings.grid.points(offset)?;
+    let mut train = settings.grid.points(offset)?;
+    if let Some(n) = settings.training_subset {
+        train = spread_subset(&train, n);
+    }
     let held = settings
         .grid
         .held_out(settings.held_out_per_axis.max(1), offset)?;
@@ -277,6 +285,11 @@ pub struct Identified {
 /// that the noise level is identifiable.
 const MIN_TARGETS: usize = 16;
 
+/// Fewest usable targets when the previous identification's posterior is the prior:
+/// the prior carries the basis weights, so fewer targets update them (Bayesian
+/// re-identification, thesis §5.3 and issue 5).
+const MIN_TARGETS_WITH_PRIOR: usize = 8;
+
 fn rel_error(model: &TorqueModel, samples: &[TorquePair]) -> f64 {
     let (mut err, mut mag) = (0.0, 0.0);
     for (q, t) in samples {
@@ -291,6 +304,33 @@ fn rel_error(model: &TorqueModel, samples: &[TorquePair]) -> f64 {
     } else {
         f64::NAN
     }
+}
+
+/// The relative error (as in [`Identified::validation`]) of each of `id`'s stored
+/// models on other data, e.g. a later session's check targets: "passive" and each group.
+pub fn errors_on(id: &Identified, samples: &[Sample]) -> Result<BTreeMap<String, f64>, IdentError> {
+    let (passive, muscles) = id.torque_models()?;
+    let mut out = BTreeMap::new();
+    out.insert(
+        "passive".to_string(),
+        rel_error(&passive, &passive_pairs(samples)),
+    );
+    for (g, (group, model)) in id.groups.iter().zip(&muscles).enumerate() {
+        out.insert(
+            group.name.clone(),
+            rel_error(model, &group_pairs(samples, g)),
+        );
+    }
+    Ok(out)
+}
+
+/// Mean of the finite values (NaN when there are none).
+pub fn mean_error(errors: impl IntoIterator<Item = f64>) -> f64 {
+    let (sum, n) = errors
+        .into_iter()
+        .filter(|e| e.is_finite())
+        .fold((0.0, 0usize), |(s, n), e| (s + e, n + 1));
+    if n == 0 { f64::NAN } else { sum / n as f64 }
 }
 
 /// A training or validation pair: configuration (rad) and torque (N·m).
@@ -336,6 +376,31 @@ pub fn fit(
     options: &FitOptions,
     priors: Option<&Identified>,
 ) -> Result<Identified, IdentError> {
+    let training = std::iter::once(passive_pairs(&data.training))
+        .chain((0..groups.len()).map(|g| group_pairs(&data.training, g)))
+        .collect();
+    fit_pairs(model, settings, groups, data, training, options, priors)
+}
+
+/// [`fit`] on given training pairs (the passive model's, then one list per group)
+/// instead of those of `data.training`; `data` is still what is stored and validated
+/// against. Re-identification adds pseudo-observations of the previous model here.
+pub fn fit_pairs(
+    model: &Model,
+    settings: &IdentSettings,
+    groups: &[StimGroup],
+    data: Dataset,
+    training: Vec<Vec<TorquePair>>,
+    options: &FitOptions,
+    priors: Option<&Identified>,
+) -> Result<Identified, IdentError> {
+    if training.len() != groups.len() + 1 {
+        return Err(IdentError::Corrupt(format!(
+            "{} training sets for {} models",
+            training.len(),
+            groups.len() + 1
+        )));
+    }
     let names: Vec<String> = std::iter::once("passive".to_string())
         .chain(groups.iter().map(|g| g.name.clone()))
         .collect();
@@ -344,11 +409,16 @@ pub fn fit(
                    variant: Variant,
                    start: Option<HyperFit>|
      -> Result<TorqueModel, IdentError> {
-        if train.len() < MIN_TARGETS {
+        let needed = if priors.is_some() {
+            MIN_TARGETS_WITH_PRIOR
+        } else {
+            MIN_TARGETS
+        };
+        if train.len() < needed {
             return Err(IdentError::TooFewTargets {
                 model: names[m].clone(),
                 used: train.len(),
-                needed: MIN_TARGETS,
+                needed,
             });
         }
         let mut opts = options.clone();
@@ -414,10 +484,10 @@ pub fn fit(
         };
         Ok([semi, parametric, gp_only])
     };
-    let passive_fits = fit_variants(0, &passive_pairs(&data.training))?;
+    let passive_fits = fit_variants(0, &training[0])?;
     let group_fits: Vec<[TorqueModel; 3]> = (0..groups.len())
         .into_par_iter()
-        .map(|g| fit_variants(g + 1, &group_pairs(&data.training, g)))
+        .map(|g| fit_variants(g + 1, &training[g + 1]))
         .collect::<Result<_, _>>()?;
     let mut validation = BTreeMap::new();
     let score = |fits: &[TorqueModel; 3], held: &[TorquePair]| VariantErrors {

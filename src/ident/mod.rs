@@ -7,4 +7,5 @@ pub mod config;
 pub mod gp;
 pub mod identify;
 pub mod protocol;
+pub mod reident;
 pub mod targets;

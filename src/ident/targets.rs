@@ -127,6 +127,38 @@ impl GridSpec {
     }
 }
 
+/// `n` of `points`, spread out: farthest-point sampling from the point nearest the
+/// centroid (Gonzalez 1985), so a reduced protocol covers the same workspace as the
+/// full grid with a quarter of the targets. Keeps the original order; all when n ≥ len.
+pub fn spread_subset(points: &[[f64; 3]], n: usize) -> Vec<[f64; 3]> {
+    if n >= points.len() {
+        return points.to_vec();
+    }
+    let d2 = |a: &[f64; 3], b: &[f64; 3]| (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>();
+    let count = points.len() as f64;
+    let centroid = [0, 1, 2].map(|k| points.iter().map(|p| p[k]).sum::<f64>() / count);
+    let mut chosen = vec![false; points.len()];
+    let mut nearest = vec![f64::INFINITY; points.len()];
+    let mut next = (0..points.len())
+        .min_by(|&a, &b| d2(&points[a], &centroid).total_cmp(&d2(&points[b], &centroid)));
+    for _ in 0..n {
+        let Some(i) = next else { break };
+        chosen[i] = true;
+        for (j, p) in points.iter().enumerate() {
+            nearest[j] = nearest[j].min(d2(p, &points[i]));
+        }
+        next = (0..points.len())
+            .filter(|&j| !chosen[j])
+            .max_by(|&a, &b| nearest[a].total_cmp(&nearest[b]).then(b.cmp(&a)));
+    }
+    points
+        .iter()
+        .zip(&chosen)
+        .filter(|(_, c)| **c)
+        .map(|(p, _)| *p)
+        .collect()
+}
+
 /// Offset that carries the thesis grid to a model whose GH centre is `shoulder_m`.
 pub fn shoulder_offset(shoulder_m: [f64; 3]) -> [f64; 3] {
     [
@@ -160,6 +192,24 @@ mod tests {
                 assert!(d > 0.02, "{t:?} too close to {p:?}");
             }
         }
+    }
+
+    #[test]
+    fn spread_subset_covers_the_grid() {
+        let grid = GridSpec::default().points([0.0; 3]).unwrap();
+        let sub = spread_subset(&grid, 16);
+        assert_eq!(sub.len(), 16);
+        let span = |pts: &[[f64; 3]], k: usize| {
+            let v = pts.iter().map(|p| p[k]);
+            v.clone().fold(f64::NEG_INFINITY, f64::max) - v.fold(f64::INFINITY, f64::min)
+        };
+        for k in 0..3 {
+            assert!((span(&sub, k) - span(&grid, k)).abs() < 1e-12, "axis {k}");
+        }
+        let mut dedup = sub.clone();
+        dedup.dedup();
+        assert_eq!(dedup.len(), 16);
+        assert_eq!(spread_subset(&grid, 100).len(), 64);
     }
 
     #[test]
