@@ -138,6 +138,7 @@ fn control(model: &str, ident: &std::path::Path, json: bool) -> Result<(), CliEr
         }
         base.push(t0.elapsed().as_secs_f64() * 1e6 / cases.len() as f64);
     }
+    let emg_us = emg_influenced_update(&plant, &k, &cases)?;
     let update_us = median(&mut per_update);
     let base_us = median(&mut base);
     report(
@@ -146,14 +147,80 @@ fn control(model: &str, ident: &std::path::Path, json: bool) -> Result<(), CliEr
             "model": plant.model().name, "groups": m, "postures": cases.len(),
             "update_median_us": update_us, "clamped_baseline_median_us": base_us,
             "ratio_to_baseline": update_us / base_us,
+            "emg_influenced_update_median_us": emg_us,
         }),
         format!(
-            "one control update ({m} groups): {update_us:.1} µs median over {} postures; clamped normal-equations baseline {base_us:.1} µs ({:.2}×)",
+            "one control update ({m} groups): {update_us:.1} µs median over {} postures; clamped normal-equations baseline {base_us:.1} µs ({:.2}×)\n\
+             one EMG-influenced update (8 EMG channels of 2 kHz for 1/30 s, the control update, assist, {m} stimulator commands through the safety limiter): {emg_us:.1} µs median",
             cases.len(),
             update_us / base_us
         ),
     );
     Ok(())
+}
+
+/// Median µs of one EMG-influenced update (issue 5): processing 1/30 s of 8-channel
+/// 2 kHz EMG with one pulse per channel, the static controller's update, the assist
+/// layer, and one command per group through recruitment and the safety limiter.
+fn emg_influenced_update(
+    plant: &crate::sim::Plant,
+    k: &crate::control::ArmKnowledge,
+    cases: &[(Vec<f64>, crate::control::Goal)],
+) -> Result<f64, CliError> {
+    use crate::control::assist::{AssistSettings, assist};
+    use crate::control::{ControllerSettings, StaticController};
+    use crate::emg::{EmgProcessor, EmgSynthesizer, MvcCalibration, ProcessorConfig, Pulse};
+    use crate::stim::{ChannelRecruitment, Recruitment, SafetyLimiter, SafetyLimits};
+    const CHANNELS: usize = 8;
+    const FS_HZ: f64 = 2000.0;
+    let frames = (FS_HZ / 30.0).round() as usize;
+    let m = k.ngroups();
+    let emg_err = |e: crate::emg::EmgError| CliError::Usage(e.to_string());
+    let stim_err = |e: crate::stim::StimError| CliError::Usage(e.to_string());
+    let mut synth =
+        EmgSynthesizer::new(Default::default(), FS_HZ, &[0.5; CHANNELS], 7).map_err(emg_err)?;
+    let activation = vec![0.3; frames * CHANNELS];
+    let mut emg = vec![0.0; frames * CHANNELS];
+    synth
+        .synthesize(&activation, &[], &mut emg)
+        .map_err(emg_err)?;
+    let mvc = MvcCalibration::new(vec![0.4; CHANNELS]).map_err(emg_err)?;
+    let mut processor =
+        EmgProcessor::new(ProcessorConfig::default(), FS_HZ, &mvc).map_err(emg_err)?;
+    let pulses: Vec<Pulse> = (0..CHANNELS)
+        .map(|channel| Pulse { channel, frame: 3 })
+        .collect();
+    let mut envelope = vec![0.0; emg.len()];
+    let recruitment = Recruitment::new(vec![ChannelRecruitment::default(); m]).map_err(stim_err)?;
+    let mut limiter = SafetyLimiter::new(SafetyLimits {
+        channels: m,
+        ..SafetyLimits::default()
+    })
+    .map_err(stim_err)?;
+    let mut ctl = StaticController::new(k, ControllerSettings::default())?;
+    let settings = AssistSettings::default();
+    let u_max = vec![1.0; m];
+    let mut times = Vec::new();
+    let mut t_s = 0.0;
+    for _ in 0..200 {
+        let t0 = Instant::now();
+        for (q, goal) in cases {
+            processor
+                .process(&emg, &pulses, &mut envelope)
+                .map_err(emg_err)?;
+            let last = &envelope[envelope.len() - CHANNELS..];
+            let voluntary: Vec<f64> = (0..m)
+                .map(|g| last.get(g).copied().unwrap_or(0.0))
+                .collect();
+            let up = ctl.update(plant, q, goal, 1.0 / 30.0)?;
+            let a = assist(&settings, &up.u, &voluntary, &u_max)?;
+            let commands = recruitment.commands(&a.u_fes, t_s).map_err(stim_err)?;
+            std::hint::black_box(limiter.limit_all(&commands).map_err(stim_err)?);
+            t_s += 1.0 / 30.0;
+        }
+        times.push(t0.elapsed().as_secs_f64() * 1e6 / cases.len() as f64);
+    }
+    Ok(median(&mut times))
 }
 
 fn median(v: &mut [f64]) -> f64 {

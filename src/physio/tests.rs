@@ -273,7 +273,7 @@ fn bad_profiles_and_inputs_name_the_field() {
         .to_string();
     assert!(err.contains("stim[4]"), "{err}");
     let err = patient
-        .step(&vec![0.0; 3], &vec![0.0; n], &vec![0.0; n], &mut out)
+        .step(&[0.0; 3], &vec![0.0; n], &vec![0.0; n], &mut out)
         .unwrap_err()
         .to_string();
     assert!(err.contains("intent"), "{err}");
