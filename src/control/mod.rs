@@ -13,7 +13,7 @@
 //! * [`feasibility`]: the map of wrist positions the static controller can hold (§6.1).
 //! * [`follower`]: quasi-static path following at the stimulation rate (§6.2) and its metrics.
 //! * [`assist`]: the EMG-influenced layer (§6.3), stimulation only for what the patient's
-//!   own effort lacks.
+//!   own effort lacks; [`therapy`]: the virtual patient and their EMG in the loop.
 
 pub mod assist;
 pub mod feasibility;
@@ -22,6 +22,7 @@ pub mod ik;
 pub mod path;
 pub mod solver;
 pub mod statics;
+pub mod therapy;
 
 pub use path::{FeasibleSet, Path, PathError, PathOptions, PathStart, find_path};
 pub use solver::{

@@ -417,6 +417,31 @@ impl LoopSettings {
     }
 }
 
+/// What stands between the controller and the plant's muscles: a patient with their own
+/// drive and impairments, and a layer that decides the stimulation from the controller's
+/// requirement ([`super::therapy`]). Without one the plant gets the controller's
+/// excitation as it is (a paralysed, unimpaired arm).
+pub trait Actuation {
+    /// At each control update: the stimulated group excitations for the controller's
+    /// required ones.
+    fn on_update(
+        &mut self,
+        t_s: f64,
+        q: &[f64],
+        goal: &Goal,
+        u_required: &[f64],
+    ) -> Result<Vec<f64>, ControlError>;
+
+    /// Each plant step: the plant's element excitations (`out`) for the stimulated
+    /// ones, with the stepper's state before the step.
+    fn excite(
+        &mut self,
+        stepper: &Stepper,
+        u_stim_elements: &[f64],
+        out: &mut [f64],
+    ) -> Result<(), ControlError>;
+}
+
 /// Plant and controller stepped together: stimulation recomputed at `update_hz` and held
 /// in between, the auxiliary hand force during the first steps, and the stimulation
 /// bookkeeping of the metrics (∫u dt, the largest change per update).
@@ -443,6 +468,9 @@ pub struct ClosedLoop<'p, 'k> {
     pub update_times_s: Vec<f64>,
     /// The latest update.
     pub last: Option<Update>,
+    /// The patient between stimulation and plant, if any.
+    pub actuation: Option<Box<dyn Actuation + 'k>>,
+    u_plant: Vec<f64>,
 }
 
 impl<'p, 'k> ClosedLoop<'p, 'k> {
@@ -472,6 +500,8 @@ impl<'p, 'k> ClosedLoop<'p, 'k> {
             max_du: 0.0,
             update_times_s: Vec::new(),
             last: None,
+            actuation: None,
+            u_plant: vec![0.0; plant.nmus()],
         })
     }
 
@@ -492,10 +522,23 @@ impl<'p, 'k> ClosedLoop<'p, 'k> {
             let dt = self.last_update_s.map_or(0.0, |t| self.t_s - t);
             let q = self.stepper.x[..self.plant.ndof()].to_vec();
             let up = self.controller.update(self.plant, &q, goal, dt)?;
-            for (old, new) in self.u.iter().zip(&up.u) {
+            let applied = match self.actuation.as_mut() {
+                Some(a) => {
+                    let u = a.on_update(self.t_s, &q, goal, &up.u)?;
+                    if u.len() != self.u.len() {
+                        return Err(invalid(
+                            "actuation",
+                            format!("{} excitations for {} groups", u.len(), self.u.len()),
+                        ));
+                    }
+                    u
+                }
+                None => up.u.clone(),
+            };
+            for (old, new) in self.u.iter().zip(&applied) {
                 self.max_du = self.max_du.max((new - old).abs());
             }
-            self.u.copy_from_slice(&up.u);
+            self.u.copy_from_slice(&applied);
             self.controller
                 .knowledge()
                 .element_excitations(&self.u, &mut self.u_elements);
@@ -515,7 +558,13 @@ impl<'p, 'k> ClosedLoop<'p, 'k> {
                     + self.settings.aux_ki_n_per_ms * self.aux_integral[i];
             }
         }
-        self.stepper.step(self.plant, &self.u_elements, &loads)?;
+        match self.actuation.as_mut() {
+            Some(a) => {
+                a.excite(&self.stepper, &self.u_elements, &mut self.u_plant)?;
+                self.stepper.step(self.plant, &self.u_plant, &loads)?;
+            }
+            None => self.stepper.step(self.plant, &self.u_elements, &loads)?,
+        }
         for (s, u) in self.stimulation_s.iter_mut().zip(&self.u) {
             *s += u * h;
         }

@@ -1,0 +1,228 @@
+//! The patient in the loop (issue 5; thesis §6.3): a [`VirtualPatient`] between the
+//! controller and the plant, their surface EMG, and the EMG-influenced layer.
+//!
+//! At each control update the patient's intent is what a healthy controller (the static
+//! controller on the unimpaired arm's identified model) would send for the same goal; the
+//! patient degrades it ([`crate::physio`]). The EMG of each stimulation channel is
+//! synthesised from the patient's own excitation of its muscles, with an artefact and an
+//! M-wave after every stimulation pulse, and processed into û_vol; the stimulation is
+//! [`assist`]'s u_required − g·û_vol.
+
+use super::assist::{AssistSettings, assist};
+use super::statics::{Actuation, ArmKnowledge, ControlError, Goal, StaticController, invalid};
+use crate::emg::{EmgProcessor, EmgSynthesizer, ProcessorConfig, Pulse, StimPulse, SynthConfig};
+use crate::physio::VirtualPatient;
+use crate::sim::{Plant, Stepper};
+
+/// EMG acquisition of the patient in the loop.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EmgSettings {
+    pub fs_hz: f64,
+    /// RMS of each channel's EMG at full voluntary excitation (mV).
+    pub mvc_rms_mv: f64,
+    pub processor: ProcessorConfig,
+    pub seed: u64,
+}
+
+impl Default for EmgSettings {
+    fn default() -> Self {
+        EmgSettings {
+            fs_hz: 2000.0,
+            mvc_rms_mv: 0.5,
+            processor: ProcessorConfig::default(),
+            seed: 11,
+        }
+    }
+}
+
+fn emg_error(e: crate::emg::EmgError) -> ControlError {
+    invalid("emg", e.to_string())
+}
+
+/// The virtual patient, their EMG and the EMG-influenced layer, as the loop's
+/// [`Actuation`].
+pub struct AssistedPatient<'k> {
+    pub patient: VirtualPatient,
+    plant: &'k Plant,
+    healthy: StaticController<'k>,
+    group_elements: Vec<Vec<usize>>,
+    synth: EmgSynthesizer,
+    processor: EmgProcessor,
+    fs_hz: f64,
+    frame_debt: f64,
+    pulse_due: Vec<bool>,
+    assist: AssistSettings,
+    u_max: Vec<f64>,
+    intent: Vec<f64>,
+    intent_elements: Vec<f64>,
+    /// The latest û_vol per group.
+    pub voluntary_estimate: Vec<f64>,
+    /// Each update's voluntary share.
+    pub voluntary_share: Vec<f64>,
+    last_update_s: Option<f64>,
+}
+
+impl<'k> AssistedPatient<'k> {
+    /// `healthy` is the unimpaired arm's identified model (the source of the intent);
+    /// `patient_knowledge` the controller's model of this patient, for its groups.
+    pub fn new(
+        plant: &'k Plant,
+        patient: VirtualPatient,
+        healthy: &'k ArmKnowledge,
+        patient_knowledge: &ArmKnowledge,
+        assist: AssistSettings,
+        emg: &EmgSettings,
+    ) -> Result<Self, ControlError> {
+        assist.validate()?;
+        if healthy.group_names != patient_knowledge.group_names {
+            return Err(invalid(
+                "healthy",
+                "the healthy and the patient's models have different stimulation groups",
+            ));
+        }
+        let m = patient_knowledge.ngroups();
+        let synth = EmgSynthesizer::new(
+            SynthConfig::default(),
+            emg.fs_hz,
+            &vec![emg.mvc_rms_mv; m],
+            emg.seed,
+        )
+        .map_err(emg_error)?;
+        // The MVC calibration of a healthy synthetic contraction: the envelope of
+        // activation 1 (the synthesiser's amplitude scale), measured as a clinic would.
+        let mut calib = EmgSynthesizer::new(
+            SynthConfig::default(),
+            emg.fs_hz,
+            &vec![emg.mvc_rms_mv; m],
+            emg.seed ^ 0xA5A5,
+        )
+        .map_err(emg_error)?;
+        let frames = (4.0 * emg.fs_hz) as usize;
+        let mut record = vec![0.0; frames * m];
+        calib
+            .synthesize(&vec![1.0; frames * m], &[], &mut record)
+            .map_err(emg_error)?;
+        let mvc = crate::emg::calibrate_mvc(&emg.processor, emg.fs_hz, m, &record, &[])
+            .map_err(emg_error)?;
+        let processor =
+            EmgProcessor::new(emg.processor.clone(), emg.fs_hz, &mvc).map_err(emg_error)?;
+        // The intent is the healthy arm's feedforward for the goal (p̂ and R̂ at q_d, no
+        // wrist feedback): the controller's own PID closes the loop, and two integrators
+        // on the same wrist error would fight.
+        let mut feedforward = super::statics::ControllerSettings::default();
+        feedforward.pid.kp_n_per_m = 0.0;
+        feedforward.pid.ki_n_per_ms = 0.0;
+        feedforward.pid.kd_ns_per_m = 0.0;
+        let healthy_ctl = StaticController::new(healthy, feedforward)?;
+        Ok(AssistedPatient {
+            patient,
+            plant,
+            healthy: healthy_ctl,
+            group_elements: patient_knowledge.group_elements.clone(),
+            synth,
+            processor,
+            fs_hz: emg.fs_hz,
+            frame_debt: 0.0,
+            pulse_due: vec![false; m],
+            assist,
+            u_max: vec![1.0; m],
+            intent: vec![0.0; m],
+            intent_elements: vec![0.0; plant.nmus()],
+            voluntary_estimate: vec![0.0; m],
+            voluntary_share: Vec::new(),
+            last_update_s: None,
+        })
+    }
+}
+
+impl Actuation for AssistedPatient<'_> {
+    fn on_update(
+        &mut self,
+        t_s: f64,
+        q: &[f64],
+        goal: &Goal,
+        u_required: &[f64],
+    ) -> Result<Vec<f64>, ControlError> {
+        let dt = self.last_update_s.map_or(0.0, |t| t_s - t);
+        self.last_update_s = Some(t_s);
+        let healthy = self.healthy.update(self.plant, q, goal, dt)?;
+        self.intent.copy_from_slice(&healthy.u);
+        for (g, elements) in self.group_elements.iter().enumerate() {
+            for &e in elements {
+                self.intent_elements[e] = self.intent[g];
+            }
+        }
+        let a = assist(
+            &self.assist,
+            u_required,
+            &self.voluntary_estimate,
+            &self.u_max,
+        )?;
+        for (due, u) in self.pulse_due.iter_mut().zip(&a.u_fes) {
+            *due = *u > 0.0;
+        }
+        self.voluntary_share.push(a.voluntary_share);
+        Ok(a.u_fes)
+    }
+
+    fn excite(
+        &mut self,
+        stepper: &Stepper,
+        u_stim_elements: &[f64],
+        out: &mut [f64],
+    ) -> Result<(), ControlError> {
+        let layout = self.plant.layout();
+        let sdot = &stepper.xdot[layout.s()];
+        self.patient
+            .step(&self.intent_elements, u_stim_elements, sdot, out)
+            .map_err(|e| invalid("patient", e.to_string()))?;
+        // EMG frames in this plant step, carrying the fraction to the next.
+        self.frame_debt += stepper.h_s * self.fs_hz;
+        let frames = self.frame_debt.floor() as usize;
+        self.frame_debt -= frames as f64;
+        if frames == 0 {
+            return Ok(());
+        }
+        let m = self.group_elements.len();
+        let own: Vec<f64> = self.patient.own_excitation().collect();
+        let level: Vec<f64> = self
+            .group_elements
+            .iter()
+            .map(|els| {
+                if els.is_empty() {
+                    0.0
+                } else {
+                    els.iter().map(|&e| own[e]).sum::<f64>() / els.len() as f64
+                }
+            })
+            .collect();
+        let activation: Vec<f64> = (0..frames).flat_map(|_| level.iter().copied()).collect();
+        let mut stim = Vec::new();
+        let mut pulses = Vec::new();
+        for (channel, due) in self.pulse_due.iter_mut().enumerate() {
+            if *due {
+                let u = self.group_elements[channel]
+                    .first()
+                    .map_or(0.0, |&e| u_stim_elements[e]);
+                stim.push(StimPulse {
+                    channel,
+                    frame: 0,
+                    level: u,
+                });
+                pulses.push(Pulse { channel, frame: 0 });
+                *due = false;
+            }
+        }
+        let mut emg = vec![0.0; frames * m];
+        self.synth
+            .synthesize(&activation, &stim, &mut emg)
+            .map_err(emg_error)?;
+        let mut estimate = vec![0.0; frames * m];
+        self.processor
+            .process(&emg, &pulses, &mut estimate)
+            .map_err(emg_error)?;
+        self.voluntary_estimate
+            .copy_from_slice(&estimate[(frames - 1) * m..]);
+        Ok(())
+    }
+}
