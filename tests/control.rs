@@ -22,14 +22,12 @@ fn identified() -> &'static Identified {
         let plant = plant();
         let groups = identify::stim_groups(plant.model(), &[]).unwrap();
         let settings = IdentSettings::default();
-        let data = identify::collect(&plant, &settings, &groups, &|_, _| {}).unwrap();
-        identify::fit(
-            plant.model(),
+        identify::identify(
+            &plant,
             &settings,
             &groups,
-            data,
             &FitOptions::default(),
-            None,
+            &|_, _| {},
         )
         .unwrap()
     })

@@ -28,8 +28,7 @@ fn reduced_reidentification_tracks_a_drifted_patient() {
     let (arm0, arm3) = (arm_of(&session0), arm_of(&later));
     let groups = identify::stim_groups(&model, &[]).expect("the 9 channels");
     let identify_full = |arm| {
-        let data = identify::collect(arm, &full, &groups, &|_, _| {}).expect("protocol");
-        identify::fit(&model, &full, &groups, data, &options, None).expect("fit")
+        identify::identify(arm, &full, &groups, &options, &|_, _| {}).expect("identification")
     };
     let previous = identify_full(&arm0);
     let fresh = identify_full(&arm3);

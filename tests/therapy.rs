@@ -16,16 +16,14 @@ use fesarm::sim::kinematics::distance_m;
 fn identify(plant: &Plant) -> Identified {
     let settings = IdentSettings::default();
     let groups = identify::stim_groups(plant.model(), &[]).expect("the 9 channels");
-    let data = identify::collect(plant, &settings, &groups, &|_, _| {}).expect("protocol");
-    identify::fit(
-        plant.model(),
+    identify::identify(
+        plant,
         &settings,
         &groups,
-        data,
         &FitOptions::default(),
-        None,
+        &|_, _| {},
     )
-    .expect("fit")
+    .expect("identification")
 }
 
 #[test]

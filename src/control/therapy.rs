@@ -147,11 +147,10 @@ impl Actuation for AssistedPatient<'_> {
         self.last_update_s = Some(t_s);
         let healthy = self.healthy.update(self.plant, q, goal, dt)?;
         self.intent.copy_from_slice(&healthy.u);
-        for (g, elements) in self.group_elements.iter().enumerate() {
-            for &e in elements {
-                self.intent_elements[e] = self.intent[g];
-            }
-        }
+        // Same groups as the patient's model (checked in `new`).
+        self.healthy
+            .knowledge()
+            .element_excitations(&self.intent, &mut self.intent_elements);
         let a = assist(
             &self.assist,
             u_required,

@@ -252,6 +252,18 @@ pub fn collect(
     })
 }
 
+/// [`collect`] then [`fit`] with no prior: a whole identification of `plant`.
+pub fn identify(
+    plant: &Plant,
+    settings: &IdentSettings,
+    groups: &[StimGroup],
+    options: &FitOptions,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> Result<Identified, IdentError> {
+    let data = collect(plant, settings, groups, progress)?;
+    fit(plant.model(), settings, groups, data, options, None)
+}
+
 /// Held-out error of the three variants, as RMS error over the held-out targets divided
 /// by the RMS torque magnitude (fractions).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
