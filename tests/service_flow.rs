@@ -64,16 +64,62 @@ async fn clinic_flow_streaming_lineage_cross_clinic_stall_fault_and_bad_input() 
     let (s, _) = a.post("/v1/clinics", json!({"name": "C"})).await;
     assert_eq!(s, 403, "a clinician cannot create clinics");
 
-    // Patient and first session, with its identification.
+    // Patient (a virtual stroke patient: the default profile) and first session, with its
+    // identification. A bad profile is refused naming its field, on create and on patch.
+    let profile: Value =
+        serde_json::from_str(&fesarm::physio::PatientProfile::default().to_json()).unwrap();
+    let mut weak = profile.clone();
+    weak["groups"]["triceps"]["strength"] = json!(3.0);
+    let mut unknown = profile.clone();
+    unknown["spasticity"]["muscles"][1] = json!("no_such_muscle");
+    let mut typo = profile.clone();
+    typo["fatigue"]["t_fat"] = json!(30.0);
+    for (bad, field) in [
+        (&weak, "profile.groups.triceps.strength"),
+        (&unknown, "profile.spasticity.muscles[1]"),
+        (&typo, "profile.fatigue.t_fat"),
+    ] {
+        let (s, v) = a
+            .post("/v1/patients", json!({"name": "x", "profile": bad}))
+            .await;
+        assert_eq!((s, v["error"]["field"].as_str()), (400, Some(field)), "{v}");
+    }
     let patient = a
         .ok(
             "/v1/patients",
-            json!({"name": "patient 1", "safety_limits": {
+            json!({"name": "patient 1", "profile": profile, "safety_limits": {
         "max_current_ma": 40.0, "max_pulse_width_us": 300.0, "max_pulse_width_step_us": 50.0,
         "min_frequency_hz": 20.0, "max_frequency_hz": 40.0}}),
         )
         .await;
     let pid = patient["id"].as_str().unwrap().to_string();
+    let (s, v) = a
+        .send(
+            reqwest::Method::PATCH,
+            &format!("/v1/patients/{pid}"),
+            Some(&json!({"profile": weak})),
+        )
+        .await;
+    assert_eq!(
+        (s, v["error"]["field"].as_str()),
+        (400, Some("profile.groups.triceps.strength")),
+        "{v}"
+    );
+    assert_eq!(
+        a.get(&format!("/v1/patients/{pid}")).await.1["profile"],
+        profile
+    );
+    let (s, v) = a
+        .post(
+            &format!("/v1/patients/{pid}/sessions"),
+            json!({"assist_gain": 2.5}),
+        )
+        .await;
+    assert_eq!(
+        (s, v["error"]["field"].as_str()),
+        (400, Some("assist_gain")),
+        "{v}"
+    );
     let session = a
         .ok(
             &format!("/v1/patients/{pid}/sessions"),
@@ -82,6 +128,9 @@ async fn clinic_flow_streaming_lineage_cross_clinic_stall_fault_and_bad_input() 
         .await;
     let sid = session["id"].as_str().unwrap().to_string();
     assert_eq!(session["status"], "identifying");
+    // The first session simulates the profile as stored; the voluntary gain defaults to 1.
+    assert_eq!(session["profile"], profile);
+    assert_eq!(session["assist_gain"], 1.0);
     let job = wait_job(
         &a,
         session["identification_job_id"].as_str().unwrap(),
@@ -177,12 +226,27 @@ async fn clinic_flow_streaming_lineage_cross_clinic_stall_fault_and_bad_input() 
         "the controller stimulates"
     );
     assert_eq!(control.last().unwrap().frames_rejected, 2);
+    // The hold: the engine's goal is an identification posture its own loop holds
+    // (`service::engine::choose_goal`).
     let mut errs: Vec<f64> = control.iter().map(|u| u.wrist_error_norm_m).collect();
     errs.sort_by(f64::total_cmp);
+    let shares: Vec<f64> = control.iter().map(|u| u.voluntary_share).collect();
     eprintln!(
-        "wrist error over 300 updates: median {:.1} mm, max {:.1} mm",
+        "wrist error over 300 updates: median {:.1} mm, max {:.1} mm; mean voluntary share {:.3}",
         errs[150] * 1e3,
-        errs[299] * 1e3
+        errs[299] * 1e3,
+        shares.iter().sum::<f64>() / shares.len() as f64
+    );
+    assert!(
+        errs[150] <= 0.020,
+        "median wrist error {:.1} mm while holding",
+        errs[150] * 1e3
+    );
+    // The stream's EMG (15 % of MVC on every channel) is the patient's voluntary drive,
+    // credited by the assist-as-needed layer.
+    assert!(
+        shares.iter().any(|s| *s > 0.0),
+        "the voluntary share is measured"
     );
     let stall = stall.expect("a stall update");
     assert!(
@@ -396,8 +460,38 @@ async fn clinic_flow_streaming_lineage_cross_clinic_stall_fault_and_bad_input() 
     .await;
     assert_eq!(job2["status"], "succeeded", "{job2}");
     assert_eq!(job2["parent_version_id"], v1.as_str());
-    assert_eq!(job2["protocol"], "full+prior");
+    // The re-identification kept the reduced protocol or fell back to the full one, and
+    // says why; the version records the same, with the check errors.
+    let protocol2 = job2["protocol"].as_str().unwrap().to_string();
+    assert!(protocol2 == "reduced" || protocol2 == "full", "{job2}");
+    assert!(
+        job2["reason"].as_str().unwrap().contains("check error"),
+        "{job2}"
+    );
     let v2 = job2["model_version_id"].as_str().unwrap().to_string();
+    let mv2 = a.get(&format!("/v1/model-versions/{v2}")).await.1;
+    assert_eq!(mv2["protocol"], protocol2.as_str());
+    assert_eq!(mv2["reason"], job2["reason"]);
+    let r = &mv2["metrics"]["reident"];
+    let stale = r["stale_check_error"].as_f64().unwrap();
+    assert!(stale.is_finite() && stale > 0.0, "{mv2}");
+    let limit = r["max_check_error"].as_f64().unwrap();
+    match (protocol2.as_str(), r["check_error"].as_f64()) {
+        ("reduced", Some(e)) => assert!(e <= limit, "{mv2}"),
+        ("full", e) => assert!(e.is_none_or(|e| e > limit), "{mv2}"),
+        _ => panic!("{mv2}"),
+    }
+    eprintln!(
+        "re-identification: {protocol2} ({}), check error {:?} (stale model {stale:.3}), {} targets",
+        mv2["reason"], r["check_error"], r["targets_run"]
+    );
+    // The second session's patient is the profile advanced once (seeded drift).
+    let want = fesarm::physio::PatientProfile::default().advance();
+    assert_eq!(next["profile"]["session"], 1);
+    assert_eq!(
+        next["profile"],
+        serde_json::from_str::<Value>(&want.to_json()).unwrap()
+    );
     let versions = a.get(&format!("/v1/patients/{pid}/model-versions")).await.1;
     let lineage: Vec<(Value, Value)> = versions
         .as_array()
@@ -409,9 +503,10 @@ async fn clinic_flow_streaming_lineage_cross_clinic_stall_fault_and_bad_input() 
         lineage,
         vec![(json!(v1), Value::Null), (json!(v2), json!(v1))]
     );
-    // Both hash their data (SHA-256). The two sessions probe the same simulated arm with the
-    // same deterministic protocol, so until a per-session arm (physio) the data are equal.
+    // Both hash their data (SHA-256); the sessions probed different arms (the patient
+    // drifted between them) with different protocols, so the data differ.
     assert_eq!(versions[1]["data_hash"].as_str().unwrap().len(), 64);
+    assert_ne!(versions[0]["data_hash"], versions[1]["data_hash"]);
     let cmp = a
         .get(&format!("/v1/model-versions/{v1}/compare/{v2}"))
         .await
@@ -493,6 +588,211 @@ async fn clinic_flow_streaming_lineage_cross_clinic_stall_fault_and_bad_input() 
     server.shutdown().await;
     let store = fesarm::store::Store::open(&db).await.unwrap();
     assert_eq!(store.integrity_check().await.unwrap(), "ok");
+}
+
+/// The `fesarm_ident_jobs_running` gauge of `/metrics`.
+async fn jobs_running(base: &str) -> u64 {
+    let text = reqwest::get(format!("{base}/metrics"))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    text.lines()
+        .find_map(|l| l.strip_prefix("fesarm_ident_jobs_running "))
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no jobs gauge in {text}"))
+}
+
+/// Cancelling a running identification stops its work within about one target's
+/// simulation (the pool is free again, the gauge of running jobs falls to 0) and writes no
+/// model version; then a reaching run on the session, polled to its end, reports its
+/// result.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cancelled_job_stops_and_a_reaching_run_reports_its_result() {
+    let dir = TempDir::new("cancel");
+    let key = create_key(&dir.0.join("fesarm.db"), "Clinic", "clinician", None);
+    let server = start(&dir).await;
+    let base = format!("http://{}", server.http_addr);
+    let rest = Rest::new(&base, &key);
+    let pid = rest.ok("/v1/patients", json!({"name": "p"})).await["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    // The full protocol (64 + 27 targets, ~10 s of work): cancelled once it has started.
+    let session = rest
+        .ok(&format!("/v1/patients/{pid}/sessions"), json!({}))
+        .await;
+    let sid = session["id"].as_str().unwrap().to_string();
+    let job_id = session["identification_job_id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let t0 = std::time::Instant::now();
+    let total = loop {
+        let j = rest.get(&format!("/v1/identifications/{job_id}")).await.1;
+        assert_eq!(j["status"], "running", "{j}");
+        if j["progress_done"].as_i64().unwrap() > 0 {
+            break j["progress_total"].as_i64().unwrap();
+        }
+        assert!(t0.elapsed() < Duration::from_secs(60), "{j}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    assert_eq!(jobs_running(&base).await, 1);
+    let cancelled_at = std::time::Instant::now();
+    let j = rest
+        .ok(&format!("/v1/identifications/{job_id}/cancel"), json!({}))
+        .await;
+    assert_eq!(j["status"], "cancelled", "{j}");
+    let done_at_cancel = j["progress_done"].as_i64().unwrap();
+    while jobs_running(&base).await != 0 {
+        assert!(
+            cancelled_at.elapsed() < Duration::from_secs(5),
+            "the cancelled job still runs {:?} after the cancel",
+            cancelled_at.elapsed()
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let latency = cancelled_at.elapsed();
+    eprintln!(
+        "cancellation: the work stopped {:.0} ms after the cancel, at target {done_at_cancel} of {total}",
+        latency.as_secs_f64() * 1e3
+    );
+    assert!(
+        done_at_cancel < total,
+        "cancelled before the protocol ended"
+    );
+    let j = rest.get(&format!("/v1/identifications/{job_id}")).await.1;
+    assert_eq!(j["status"], "cancelled", "{j}");
+    assert!(j["model_version_id"].is_null(), "{j}");
+    assert_eq!(
+        rest.get(&format!("/v1/patients/{pid}/model-versions"))
+            .await
+            .1,
+        json!([]),
+        "a cancelled job writes no version"
+    );
+    let metrics = reqwest::get(format!("{base}/metrics"))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        metrics.contains("fesarm_ident_jobs_total{status=\"cancelled\"} 1"),
+        "{metrics}"
+    );
+
+    // The pool is free: the full identification runs at once. With it (the same as
+    // `tests/control.rs`'s: the protocol is deterministic whatever the thread count), a
+    // reaching run on the 960-point map to that test's target, grid point (8, 8, 1), from a
+    // seeded random start at least 25 cm away.
+    let job = rest
+        .ok(&format!("/v1/sessions/{sid}/identifications"), json!({}))
+        .await;
+    let job = wait_job(&rest, job["id"].as_str().unwrap(), Duration::from_secs(300)).await;
+    assert_eq!(job["status"], "succeeded", "{job}");
+    let version = job["model_version_id"].as_str().unwrap();
+    let ident = &rest
+        .get(&format!("/v1/model-versions/{version}?include=ident"))
+        .await
+        .1["ident"];
+    let offset: [f64; 3] = serde_json::from_value(ident["data"]["grid_offset_m"].clone()).unwrap();
+    let grid = fesarm::ident::targets::GridSpec {
+        counts: [12, 10, 8],
+        ..Default::default()
+    };
+    let goal = grid.points(offset).unwrap()[(10 + 8) * 12 + 8];
+    let t_reach = std::time::Instant::now();
+    let run = rest
+        .ok(
+            &format!("/v1/sessions/{sid}/reaching-runs"),
+            json!({"to_m": goal, "seed": 1, "min_distance_m": 0.25, "feasibility_counts": [12, 10, 8]}),
+        )
+        .await;
+    let run_id = run["id"].as_str().unwrap().to_string();
+    let run = loop {
+        let (s, r) = rest.get(&format!("/v1/reaching-runs/{run_id}")).await;
+        assert_eq!(s, 200, "{r}");
+        if r["status"] != "running" {
+            break r;
+        }
+        assert!(t_reach.elapsed() < Duration::from_secs(180), "{r}");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    };
+    assert_eq!(run["status"], "succeeded", "{run}");
+    assert!(run["finished_at"].is_string(), "{run}");
+    let r = &run["result"];
+    let f64_of = |v: &Value| {
+        v.as_f64()
+            .unwrap_or_else(|| panic!("not a number: {v} in {r}"))
+    };
+    let vec3 = |v: &Value| -> [f64; 3] {
+        let a: Vec<f64> = serde_json::from_value(v.clone()).unwrap();
+        [a[0], a[1], a[2]]
+    };
+    let target = vec3(&r["target_m"]);
+    let start_m = vec3(&r["start_m"]);
+    let dist =
+        |a: &[f64; 3], b: &[f64; 3]| (0..3).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>().sqrt();
+    assert!(dist(&target, &goal) < 1e-12, "{r}");
+    assert!(dist(&start_m, &target) >= 0.25, "{r}");
+    let map_points = r["map_points"].as_u64().unwrap();
+    let feasible = r["feasible_points"].as_u64().unwrap();
+    assert_eq!(map_points, 960);
+    assert!((1..=map_points).contains(&feasible), "{r}");
+    let final_error = f64_of(&r["final_error_m"]);
+    assert!(
+        final_error.is_finite() && (0.0..1.0).contains(&final_error),
+        "{r}"
+    );
+    assert!(f64_of(&r["path_rms_error_m"]) >= 0.0);
+    assert!(r["fault"].is_null(), "{r}");
+    assert_eq!(
+        r["success"].as_bool().unwrap(),
+        final_error <= 0.02,
+        "success is the final error within the 2 cm tolerance: {r}"
+    );
+    let duration = f64_of(&r["duration_s"]);
+    assert!(duration > 0.0, "{r}");
+    let waypoints = r["waypoints_m"].as_array().unwrap();
+    assert!(dist(&vec3(&waypoints[0]), &start_m) < 1e-9, "{r}");
+    // The trace: the wrist at every control update, time increasing, its error the distance
+    // to the waypoint held, the excitations in [0, 1].
+    let trace = r["trace"].as_array().unwrap();
+    assert!(trace.len() > 10, "{r}");
+    let mut t_prev = -1.0;
+    for p in trace {
+        let t = f64_of(&p["t_s"]);
+        assert!(t > t_prev && t <= duration + 1e-9, "{p}");
+        t_prev = t;
+        let w = vec3(&p["wrist_m"]);
+        let k = p["waypoint"].as_u64().unwrap() as usize;
+        assert!(k < waypoints.len(), "{p}");
+        assert!(
+            (dist(&w, &vec3(&waypoints[k])) - f64_of(&p["error_m"])).abs() < 1e-9,
+            "{p}"
+        );
+        let u: Vec<f64> = serde_json::from_value(p["u"].clone()).unwrap();
+        assert_eq!(u.len(), 9);
+        assert!(u.iter().all(|x| (0.0..=1.0).contains(x)), "{p}");
+    }
+    let last = trace.last().unwrap();
+    assert!(
+        (dist(&vec3(&last["wrist_m"]), &target) - final_error).abs() < 0.05,
+        "the trace ends near the final error: {last} vs {final_error}"
+    );
+    eprintln!(
+        "reaching run: {} of {map_points} points feasible, start {:.0} mm from the target, final error {:.1} mm, success {}, {} trace points, {:.1} s simulated, {:.1} s wall",
+        feasible,
+        dist(&start_m, &target) * 1e3,
+        final_error * 1e3,
+        r["success"],
+        trace.len(),
+        duration,
+        t_reach.elapsed().as_secs_f64()
+    );
+    server.shutdown().await;
 }
 
 /// The OpenAPI document is a valid OpenAPI 3.1 document, and its operations are exactly

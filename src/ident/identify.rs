@@ -6,13 +6,14 @@
 
 use super::config::{ConfigAngles, hand_force_torques};
 use super::gp::{FitOptions, GpError, HyperFit, N_OUT, TorqueModel, TorqueModelData, Variant};
-use super::protocol::{ProtocolSettings, TargetRecord, run_protocol};
+use super::protocol::{ProtocolSettings, TargetRecord, run_protocol_cancellable};
 use super::targets::{GridSpec, TargetError, shoulder_offset, spread_subset};
 use crate::model::Model;
 use crate::sim::{Plant, SimError};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
+use std::sync::atomic::AtomicBool;
 
 /// Version of the identified-model file.
 pub const IDENT_SCHEMA: u32 = 1;
@@ -39,6 +40,9 @@ pub enum IdentError {
     Corrupt(String),
     #[error("the identified model belongs to model {found}, not {expected}")]
     WrongModel { expected: String, found: String },
+    /// The caller's cancel flag was set ([`collect_cancellable`]).
+    #[error("cancelled")]
+    Cancelled,
 }
 
 /// A stimulation channel: a name and the elements it excites together.
@@ -210,6 +214,18 @@ pub fn collect(
     groups: &[StimGroup],
     progress: &(dyn Fn(usize, usize) + Sync),
 ) -> Result<Dataset, IdentError> {
+    collect_cancellable(plant, settings, groups, progress, &AtomicBool::new(false))
+}
+
+/// [`collect`], stopping with [`IdentError::Cancelled`] once `cancel` is set: it is checked
+/// before each target ([`run_protocol_cancellable`]) and at the end.
+pub fn collect_cancellable(
+    plant: &Plant,
+    settings: &IdentSettings,
+    groups: &[StimGroup],
+    progress: &(dyn Fn(usize, usize) + Sync),
+    cancel: &AtomicBool,
+) -> Result<Dataset, IdentError> {
     let eq = plant.passive_equilibrium(None)?;
     let n = plant.ndof();
     let offset = shoulder_offset(plant.shoulder_position(&eq.x[..n]));
@@ -232,7 +248,7 @@ pub fn collect(
     let targets: Vec<[f64; 3]> = train.iter().chain(held.iter()).copied().collect();
     let total = targets.len();
     let done = std::sync::atomic::AtomicUsize::new(0);
-    let records = run_protocol(
+    let records = run_protocol_cancellable(
         plant,
         &eq.x,
         &element_sets,
@@ -242,7 +258,12 @@ pub fn collect(
             let k = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
             progress(k, total);
         },
-    )?;
+        cancel,
+    )?
+    .ok_or(IdentError::Cancelled)?;
+    if cancel.load(std::sync::atomic::Ordering::Relaxed) {
+        return Err(IdentError::Cancelled);
+    }
     let samples: Vec<Sample> = records.iter().map(|r| to_sample(plant, r)).collect();
     let (training, held_out) = samples.split_at(train.len());
     Ok(Dataset {

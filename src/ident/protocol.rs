@@ -20,6 +20,7 @@ use crate::sim::kinematics::distance_m;
 use crate::sim::{Loads, Plant, SimError, Stepper};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use std::sync::atomic::{AtomicBool, Ordering};
 
 /// Settings of Table 5.2, plus the checks that flag a failed hold.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -352,6 +353,25 @@ pub fn run_protocol(
     s: &ProtocolSettings,
     progress: &(dyn Fn() + Sync),
 ) -> Result<Vec<TargetRecord>, SimError> {
+    let never = AtomicBool::new(false);
+    Ok(
+        run_protocol_cancellable(plant, x_eq, groups, targets, s, progress, &never)?
+            .unwrap_or_default(),
+    )
+}
+
+/// [`run_protocol`], checking `cancel` before each target: once it is set, no further
+/// target starts and the result is `None` (the targets already running finish first, so
+/// the work stops within about one target's simulation).
+pub fn run_protocol_cancellable(
+    plant: &Plant,
+    x_eq: &[f64],
+    groups: &[Vec<usize>],
+    targets: &[[f64; 3]],
+    s: &ProtocolSettings,
+    progress: &(dyn Fn() + Sync),
+    cancel: &AtomicBool,
+) -> Result<Option<Vec<TargetRecord>>, SimError> {
     s.validate()?;
     plant.check_state(x_eq, "equilibrium")?;
     for (i, g) in groups.iter().enumerate() {
@@ -373,9 +393,12 @@ pub fn run_protocol(
     Ok(targets
         .par_iter()
         .map(|&t| {
+            if cancel.load(Ordering::Relaxed) {
+                return None;
+            }
             let r = run_target(plant, x_eq, groups, t, s);
             progress();
-            r
+            Some(r)
         })
         .collect())
 }

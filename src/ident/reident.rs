@@ -10,12 +10,13 @@
 
 use super::gp::{FitOptions, N_OUT, TorqueModel};
 use super::identify::{
-    IdentError, IdentSettings, Identified, Sample, TorquePair, collect, errors_on, fit, fit_pairs,
-    group_pairs, mean_error, passive_pairs,
+    IdentError, IdentSettings, Identified, Sample, TorquePair, collect_cancellable, errors_on, fit,
+    fit_pairs, group_pairs, mean_error, passive_pairs,
 };
 use crate::model::Model;
 use crate::sim::Plant;
 use serde::{Deserialize, Serialize};
+use std::sync::atomic::AtomicBool;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -198,6 +199,21 @@ pub fn reidentify(
     options: &FitOptions,
     progress: &(dyn Fn(usize, usize) + Sync),
 ) -> Result<Reidentified, IdentError> {
+    let never = AtomicBool::new(false);
+    reidentify_cancellable(model, arm, previous, settings, options, progress, &never)
+}
+
+/// [`reidentify`], stopping with [`IdentError::Cancelled`] once `cancel` is set (checked
+/// before each target of either protocol, [`collect_cancellable`]).
+pub fn reidentify_cancellable(
+    model: &Model,
+    arm: &Plant,
+    previous: &Identified,
+    settings: &ReidentSettings,
+    options: &FitOptions,
+    progress: &(dyn Fn(usize, usize) + Sync),
+    cancel: &AtomicBool,
+) -> Result<Reidentified, IdentError> {
     settings.validate()?;
     previous.check_model(model)?;
     let groups = previous.groups.clone();
@@ -206,7 +222,7 @@ pub fn reidentify(
         held_out_per_axis: settings.check_per_axis,
         ..settings.full.clone()
     };
-    let data = collect(arm, &reduced, &groups, progress)?;
+    let data = collect_cancellable(arm, &reduced, &groups, progress, cancel)?;
     let reduced_targets = data.training.len() + data.held_out.len();
     let stale_check_error = mean_error(errors_on(previous, &data.held_out)?.into_values());
     let prior = widened(previous, settings.prior_drift);
@@ -269,7 +285,7 @@ pub fn reidentify(
         }),
         (Err(e), None) => Err(e),
         (_, Some(reason)) => {
-            let data = collect(arm, &settings.full, &groups, progress)?;
+            let data = collect_cancellable(arm, &settings.full, &groups, progress, cancel)?;
             let identified = fit(model, &settings.full, &groups, data, options, Some(&prior))?;
             Ok(Reidentified {
                 identified,

@@ -88,6 +88,27 @@ impl VirtualPatient {
         &self.fitness
     }
 
+    /// Set the fitness of every element (a saved state), each clamped to [μ_min, 1].
+    pub fn restore_fitness(&mut self, fitness: &[f64]) -> Result<(), PhysioError> {
+        if fitness.len() != self.fitness.len() {
+            return Err(PhysioError::Shape {
+                field: "fitness".into(),
+                expected: self.fitness.len(),
+                got: fitness.len(),
+            });
+        }
+        if let Some(i) = fitness.iter().position(|v| !v.is_finite()) {
+            return Err(PhysioError::NonFinite {
+                field: format!("fitness[{i}]"),
+            });
+        }
+        let lo = self.profile.fatigue.mu_min.min(1.0);
+        for (mu, v) in self.fitness.iter_mut().zip(fitness) {
+            *mu = v.clamp(lo, 1.0);
+        }
+        Ok(())
+    }
+
     /// The patient's own excitation per element at the last step (voluntary plus
     /// reflex): what the EMG electrodes see.
     pub fn own_excitation(&self) -> impl Iterator<Item = f64> + '_ {

@@ -12,21 +12,27 @@
 //!    that holds the goal, from the measured joint angles when the device sends them
 //!    (a real patient in the loop; the simulator then runs beside as a shadow) or from
 //!    the simulator's.
-//! 3. [`emg_influence`], the seam of the EMG-influenced layer, turns u_required and û_vol
-//!    into the stimulation u_fes and the voluntary share.
+//! 3. [`emg_influence`], the EMG-influenced layer ([`crate::control::assist`]), turns
+//!    u_required and û_vol into the stimulation u_fes = clamp(u_required − g·û_vol, 0,
+//!    u_max) and the voluntary share.
 //! 4. [`Recruitment`] maps u_fes to pulse widths and the [`SafetyLimiter`] passes them:
 //!    the commands sent out are the limiter's.
-//! 5. The simulator (the patient's arm) advances one update period under the excitation
-//!    the limited commands deliver.
+//! 5. The simulator (the patient's arm that day: the model with the profile's
+//!    strengths) advances one update period under the excitation the limited commands
+//!    deliver, through the session's [`VirtualPatient`] when the patient has a profile
+//!    (reflexes, fatigue; their own intent is zero, since the service does not know the
+//!    task's healthy command).
 //!
 //! Every input is checked before any state changes, so a rejected frame leaves the
 //! session as it was. A non-finite simulator state faults the engine: stimulation stops
 //! and every later request gets the fault.
 
+use crate::control::assist::{AssistSettings, assist};
 use crate::control::{ArmKnowledge, ControlError, ControllerSettings, Goal, StaticController};
 use crate::emg::{EmgProcessor, MvcCalibration, ProcessorConfig, Pulse};
 use crate::ident::config::config_angles;
 use crate::ident::identify::Identified;
+use crate::physio::{PatientProfile, VirtualPatient};
 use crate::sim::kinematics::distance_m;
 use crate::sim::{Loads, Plant, Stepper};
 use crate::stim::{Recruitment, SafetyLimiter, SafetyLimits, StimCommand};
@@ -134,6 +140,11 @@ pub struct EngineSpec {
     /// Wrist goal asked for at session open (m); `None`: the identification posture
     /// nearest the grid's centre.
     pub goal_wrist_m: Option<[f64; 3]>,
+    /// The EMG-influenced layer's settings (the voluntary gain g).
+    pub assist: AssistSettings,
+    /// The virtual patient's profile of the session, if the patient has one: the
+    /// simulator's excitation then goes through their [`VirtualPatient`].
+    pub profile: Option<PatientProfile>,
 }
 
 /// What survives a restart: the simulator's state and the counters.
@@ -146,6 +157,9 @@ pub struct EngineState {
     pub samples: u64,
     /// Whether the arm has been put at the goal posture.
     pub placed: bool,
+    /// The virtual patient's fitness per element (fatigue); empty without a patient.
+    #[serde(default)]
+    pub fitness: Vec<f64>,
 }
 
 /// One control update's output.
@@ -173,34 +187,63 @@ pub struct EmgBlock {
     pub measured_q_rad: Option<Vec<f64>>,
 }
 
-/// The seam of the EMG-influenced layer (thesis §6.3). Today the stimulation is the static
-/// controller's u_required, and the voluntary share is measured: the part of the required
-/// excitation that the patient's own EMG covers, Σ_g min(û_vol,g, u_req,g) / Σ_g u_req,g
-/// (0 when nothing is required). `control::emg_layer` replaces the first line with
-/// u_fes = clamp(u_required − g·û_vol, 0, u_max).
-pub fn emg_influence(u_required: &[f64], u_vol: &[f64], u_fes: &mut [f64]) -> f64 {
-    u_fes.copy_from_slice(u_required);
-    let required: f64 = u_required.iter().sum();
-    if required <= 0.0 {
-        return 0.0;
+/// The EMG-influenced layer (thesis §6.3; [`crate::control::assist`]): u_fes =
+/// clamp(u_required − g·û_vol, 0, u_max) into `u_fes`, and the voluntary share
+/// Σ min(g·û_vol, u_required) / Σ u_required (0 when nothing is required).
+pub fn emg_influence(
+    settings: &AssistSettings,
+    u_required: &[f64],
+    u_vol: &[f64],
+    u_max: &[f64],
+    u_fes: &mut [f64],
+) -> Result<f64, ControlError> {
+    let a = assist(settings, u_required, u_vol, u_max)?;
+    if a.u_fes.len() != u_fes.len() {
+        return Err(ControlError::Invalid {
+            field: "u_fes".into(),
+            reason: format!("{} values for {} groups", u_fes.len(), a.u_fes.len()),
+        });
     }
-    let covered: f64 = u_required
-        .iter()
-        .zip(u_vol)
-        .map(|(r, v)| v.clamp(0.0, 1.0).min(*r))
-        .sum();
-    (covered / required).clamp(0.0, 1.0)
+    u_fes.copy_from_slice(&a.u_fes);
+    Ok(a.voluntary_share)
 }
 
-/// The goal posture: the identification's passive posture nearest `wanted` (or nearest the
-/// training grid's centre), as a goal and the joint angles that hold it. With `wanted`,
-/// the wrist inverse kinematics moves that posture onto it.
+/// Length of the hold that checks a candidate goal (s), and the largest settled error
+/// (the mean over its last second) accepted (m).
+pub const GOAL_CHECK_S: f64 = 5.0;
+pub const GOAL_TOLERANCE_M: f64 = 0.01;
+
+/// The goal the engine holds and how it was chosen.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GoalChoice {
+    pub goal: Goal,
+    /// The joint angles the arm is placed at (the goal's).
+    pub q_rad: Vec<f64>,
+    /// Candidates whose hold was checked (0: the goal was asked for, not checked).
+    pub checked: usize,
+    /// Mean wrist error over the last second of the chosen goal's check hold (m); NaN
+    /// when not checked.
+    pub settled_error_m: f64,
+}
+
+/// The goal posture. With `spec.goal_wrist_m`, the identification's passive posture nearest
+/// it moved onto it by the wrist inverse kinematics. Without, the passive postures in
+/// order of distance from the training grid's centre, each held from rest for
+/// [`GOAL_CHECK_S`] by the session's own loop (this engine: controller, EMG layer with no
+/// voluntary EMG, recruitment, limiter, patient): the first whose settled error is within
+/// [`GOAL_TOLERANCE_M`], else the best held. Not every identification posture can be held
+/// by the static controller on its models (the feasibility map of `tests/control.rs`
+/// holds a fifth of its grid); on a 27-target identification of the default arm the
+/// posture nearest the centre settles 70 mm off (the same in `ClosedLoop`), the third
+/// nearest within 3 mm.
 pub fn choose_goal(
     plant: &Plant,
+    spec: &EngineSpec,
+    knowledge: &ArmKnowledge,
     id: &Identified,
-    wanted: Option<[f64; 3]>,
-) -> Result<(Goal, Vec<f64>), EngineError> {
-    let usable: Vec<&crate::ident::identify::Sample> = id
+    x_rest: &[f64],
+) -> Result<GoalChoice, EngineError> {
+    let mut usable: Vec<&crate::ident::identify::Sample> = id
         .data
         .training
         .iter()
@@ -211,27 +254,82 @@ pub fn choose_goal(
             "the model version has no usable training posture".into(),
         ));
     }
-    let aim = wanted.unwrap_or_else(|| {
+    let goal_of = |q: &[f64]| Goal {
+        wrist_m: plant.wrist_position(q),
+        config_rad: config_angles(plant, q),
+        q_rad: q.to_vec(),
+    };
+    let centre = {
         let n = usable.len() as f64;
         [0, 1, 2].map(|i| usable.iter().map(|s| s.target_m[i]).sum::<f64>() / n)
-    });
-    let nearest = usable
-        .iter()
-        .min_by(|a, b| distance_m(&a.target_m, &aim).total_cmp(&distance_m(&b.target_m, &aim)))
-        .ok_or_else(|| EngineError::Precondition("no posture".into()))?;
-    let q = match wanted {
-        Some(w) => crate::control::ik::wrist_ik(plant, w, &nearest.q_rad, 1e-3)
-            .map_err(|e| invalid("goal_wrist_m", format!("{e}")))?,
-        None => nearest.q_rad.clone(),
     };
-    Ok((
-        Goal {
-            wrist_m: plant.wrist_position(&q),
-            config_rad: config_angles(plant, &q),
-            q_rad: q.clone(),
-        },
-        q,
-    ))
+    let aim = spec.goal_wrist_m.unwrap_or(centre);
+    usable.sort_by(|a, b| distance_m(&a.target_m, &aim).total_cmp(&distance_m(&b.target_m, &aim)));
+    if let Some(w) = spec.goal_wrist_m {
+        let q = crate::control::ik::wrist_ik(plant, w, &usable[0].q_rad, 1e-3)
+            .map_err(|e| invalid("goal_wrist_m", format!("{e}")))?;
+        return Ok(GoalChoice {
+            goal: goal_of(&q),
+            q_rad: q,
+            checked: 0,
+            settled_error_m: f64::NAN,
+        });
+    }
+    let updates = (GOAL_CHECK_S * spec.update_hz).round().max(1.0) as usize;
+    let tail = (spec.update_hz.round() as usize).clamp(1, updates);
+    let mut best: Option<(f64, &[f64])> = None;
+    for (k, s) in usable.iter().enumerate() {
+        let goal = goal_of(&s.q_rad);
+        let mut trial = Engine::build(
+            plant,
+            spec,
+            Some((knowledge, goal, s.q_rad.clone())),
+            None,
+            x_rest,
+        )?;
+        let mut errors = Vec::with_capacity(updates);
+        for _ in 0..updates {
+            match trial.update(None, None) {
+                Ok(u) => errors.push(u.wrist_error_norm_m),
+                Err(EngineError::Faulted(_)) => break,
+                Err(e) => return Err(e),
+            }
+        }
+        let settled = if errors.len() == updates {
+            errors[updates - tail..].iter().sum::<f64>() / tail as f64
+        } else {
+            f64::INFINITY
+        };
+        if settled <= GOAL_TOLERANCE_M {
+            return Ok(GoalChoice {
+                goal: goal_of(&s.q_rad),
+                q_rad: s.q_rad.clone(),
+                checked: k + 1,
+                settled_error_m: settled,
+            });
+        }
+        if best.is_none_or(|(e, _)| settled < e) {
+            best = Some((settled, &s.q_rad));
+        }
+    }
+    let (settled, q) = best.ok_or_else(|| EngineError::Precondition("no posture".into()))?;
+    Ok(GoalChoice {
+        goal: goal_of(q),
+        q_rad: q.to_vec(),
+        checked: usable.len(),
+        settled_error_m: settled,
+    })
+}
+
+fn check_groups(knowledge: &ArmKnowledge, spec: &EngineSpec) -> Result<(), EngineError> {
+    if knowledge.group_names != spec.groups {
+        return Err(EngineError::Precondition(format!(
+            "the model version's groups ({}) are not the patient's ({})",
+            knowledge.group_names.join(", "),
+            spec.groups.join(", ")
+        )));
+    }
+    Ok(())
 }
 
 /// The session's engine, borrowing the patient's arm and the active model's knowledge.
@@ -251,6 +349,15 @@ pub struct Engine<'a> {
     u_applied: Vec<f64>,
     u_elements: Vec<f64>,
     group_elements: Vec<Vec<usize>>,
+    /// Per-group ceilings of u_fes (the controller's).
+    u_max: Vec<f64>,
+    /// The virtual patient between the stimulation and the plant, if there is one; their
+    /// intended excitation (zero: the service does not know the task's intent) and the
+    /// plant's excitation.
+    patient: Option<VirtualPatient>,
+    intent: Vec<f64>,
+    u_plant: Vec<f64>,
+    goal_choice: Option<GoalChoice>,
     fault: Option<String>,
     // Work buffers.
     chunk: Vec<f64>,
@@ -260,11 +367,46 @@ pub struct Engine<'a> {
 
 impl<'a> Engine<'a> {
     /// An engine from a saved state (or the rest posture `x_rest`), with the active
-    /// model's `knowledge` and its identification, if the session has one.
+    /// model's `knowledge` and its identification, if the session has one; the goal is
+    /// [`choose_goal`]'s.
     pub fn new(
         plant: &'a Plant,
         spec: &'a EngineSpec,
         model: Option<(&'a ArmKnowledge, &Identified)>,
+        state: Option<EngineState>,
+        x_rest: &[f64],
+    ) -> Result<Engine<'a>, EngineError> {
+        let goal = match model {
+            Some((knowledge, id)) => {
+                check_groups(knowledge, spec)?;
+                let c = choose_goal(plant, spec, knowledge, id, x_rest)?;
+                Some((knowledge, c))
+            }
+            None => None,
+        };
+        let choice = goal.as_ref().map(|(_, c)| c.clone());
+        let mut engine = Engine::build(
+            plant,
+            spec,
+            goal.map(|(k, c)| (k, c.goal, c.q_rad)),
+            state,
+            x_rest,
+        )?;
+        engine.goal_choice = choice;
+        Ok(engine)
+    }
+
+    /// How the goal was chosen, if there is one.
+    pub fn goal_choice(&self) -> Option<&GoalChoice> {
+        self.goal_choice.as_ref()
+    }
+
+    /// An engine holding `goal` (with the joint angles `q` it is placed at) with
+    /// `knowledge`, or none.
+    fn build(
+        plant: &'a Plant,
+        spec: &'a EngineSpec,
+        goal: Option<(&'a ArmKnowledge, Goal, Vec<f64>)>,
         state: Option<EngineState>,
         x_rest: &[f64],
     ) -> Result<Engine<'a>, EngineError> {
@@ -275,22 +417,28 @@ impl<'a> Engine<'a> {
             updates: 0,
             samples: 0,
             placed: false,
+            fitness: Vec::new(),
         });
+        let patient = match &spec.profile {
+            Some(profile) => {
+                let mut p = VirtualPatient::new(plant.model(), profile, spec.h_s)
+                    .map_err(|e| invalid("profile", e.to_string()))?;
+                // A saved fitness that does not fit the patient leaves them rested.
+                if !state.fitness.is_empty() {
+                    p.restore_fitness(&state.fitness).ok();
+                }
+                Some(p)
+            }
+            None => None,
+        };
         if plant.check_state(&state.x, "state.x").is_err() {
             state.x = x_rest.to_vec();
             state.placed = false;
         }
         let mut aux_left = 0;
-        let controller = match model {
-            Some((knowledge, id)) => {
-                if knowledge.group_names != spec.groups {
-                    return Err(EngineError::Precondition(format!(
-                        "the model version's groups ({}) are not the patient's ({})",
-                        knowledge.group_names.join(", "),
-                        spec.groups.join(", ")
-                    )));
-                }
-                let (goal, q) = choose_goal(plant, id, spec.goal_wrist_m)?;
+        let controller = match goal {
+            Some((knowledge, goal, q)) => {
+                check_groups(knowledge, spec)?;
                 if !state.placed {
                     state.x = plant.state_at(&q, true);
                     state.placed = true;
@@ -336,6 +484,14 @@ impl<'a> Engine<'a> {
             })
             .collect();
         let ng = spec.groups.len();
+        spec.assist
+            .validate()
+            .map_err(|_| invalid("assist_gain", "must be in [0, 2]"))?;
+        let u_max = if spec.controller.u_max.len() == ng {
+            spec.controller.u_max.clone()
+        } else {
+            vec![1.0; ng]
+        };
         let aux_goal_m = controller
             .as_ref()
             .map_or([0.0; 3], |(_, g): &(StaticController, Goal)| g.wrist_m);
@@ -355,6 +511,11 @@ impl<'a> Engine<'a> {
             u_applied: vec![0.0; ng],
             u_elements: vec![0.0; plant.nmus()],
             group_elements,
+            u_max,
+            patient,
+            intent: vec![0.0; plant.nmus()],
+            u_plant: vec![0.0; plant.nmus()],
+            goal_choice: None,
             fault: None,
             chunk: Vec::new(),
             chunk_out: Vec::new(),
@@ -365,6 +526,10 @@ impl<'a> Engine<'a> {
     pub fn state(&self) -> EngineState {
         EngineState {
             x: self.stepper.x.clone(),
+            fitness: self
+                .patient
+                .as_ref()
+                .map_or_else(Vec::new, |p| p.fitness().to_vec()),
             ..self.state.clone()
         }
     }
@@ -564,7 +729,16 @@ impl<'a> Engine<'a> {
             Err(ControlError::Solver(e)) => return Err(self.set_fault(e.to_string())),
             Err(e) => return Err(self.set_fault(e.to_string())),
         };
-        let voluntary_share = emg_influence(&up.u, &self.u_vol, &mut self.u_fes);
+        let voluntary_share = match emg_influence(
+            &self.spec.assist,
+            &up.u,
+            &self.u_vol,
+            &self.u_max,
+            &mut self.u_fes,
+        ) {
+            Ok(v) => v,
+            Err(e) => return Err(self.set_fault(format!("the EMG-influenced layer: {e}"))),
+        };
         let t = self.state.t_s;
         let commands = self.apply(t)?;
         let wrist_fb = match measured_wrist {
@@ -658,7 +832,19 @@ impl<'a> Engine<'a> {
             }
             self.aux_left -= 1;
         }
-        if let Err(e) = self.stepper.step(self.plant, &self.u_elements, &loads) {
+        // The stimulated excitation reaches the plant through the patient, if there is
+        // one (reflexes, fatigue: `VirtualPatient::step`, as `control::therapy` does).
+        let stepped = match self.patient.as_mut() {
+            Some(p) => {
+                let sdot = &self.stepper.xdot[self.plant.layout().s()];
+                match p.step(&self.intent, &self.u_elements, sdot, &mut self.u_plant) {
+                    Ok(()) => self.stepper.step(self.plant, &self.u_plant, &loads),
+                    Err(e) => return Err(self.set_fault(format!("the virtual patient: {e}"))),
+                }
+            }
+            None => self.stepper.step(self.plant, &self.u_elements, &loads),
+        };
+        if let Err(e) = stepped {
             return Err(self.set_fault(e.to_string()));
         }
         if let Some(i) = self.stepper.x.iter().position(|v| !v.is_finite()) {
@@ -715,11 +901,29 @@ mod tests {
     use super::*;
 
     #[test]
-    fn voluntary_share_is_the_covered_part_of_the_requirement() {
+    fn the_emg_layer_stimulates_what_the_voluntary_drive_lacks() {
         let mut out = [0.0; 3];
-        let s = emg_influence(&[0.5, 0.0, 0.5], &[0.25, 0.9, 1.0], &mut out);
-        assert_eq!(out, [0.5, 0.0, 0.5]);
+        let full = AssistSettings::default();
+        let s = emg_influence(
+            &full,
+            &[0.5, 0.0, 0.5],
+            &[0.25, 0.9, 1.0],
+            &[1.0; 3],
+            &mut out,
+        )
+        .unwrap();
+        assert_eq!(out, [0.25, 0.0, 0.0]);
         assert!((s - 0.75).abs() < 1e-12);
-        assert_eq!(emg_influence(&[0.0; 3], &[1.0; 3], &mut out), 0.0);
+        let plain = AssistSettings { gain: 0.0 };
+        let s = emg_influence(
+            &plain,
+            &[0.5, 0.0, 0.5],
+            &[0.25, 0.9, 1.0],
+            &[1.0, 1.0, 0.4],
+            &mut out,
+        )
+        .unwrap();
+        assert_eq!((out, s), ([0.5, 0.0, 0.4], 0.0));
+        assert!(emg_influence(&full, &[0.5], &[0.1, 0.2], &[1.0], &mut out[..1]).is_err());
     }
 }

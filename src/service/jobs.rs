@@ -7,10 +7,15 @@
 //! job succeeded, the session using it); a job killed before that leaves no version, and
 //! the next start marks it failed ([`crate::store::Store::fail_interrupted_jobs`]).
 //!
-//! The protocol is the full one (`ident::identify::collect` then `fit`), with the parent
-//! version's posterior as the prior of every fit when there is a parent. This is the seam
-//! of re-identification: the reduced protocol replaces the call in [`run_identification`]
-//! and names itself in `protocol` and `reason`.
+//! The first identification of a patient runs the full protocol (`ident::identify`'s
+//! collect, then fit). Later ones re-identify from the patient's latest version
+//! (`ident::reident::reidentify`: the reduced protocol with the previous posterior as
+//! prior, or the full one when the check targets say it is not enough); the version names
+//! the protocol that was kept (`full` or `reduced`) and why, and its metrics carry the
+//! check errors. Both run on the session's arm (the day's patient), and both stop within
+//! about one target once the job is cancelled (the `*_cancellable` variants: the flag is
+//! checked before each target), so a cancelled job frees the pool at once and writes no
+//! version.
 
 use super::types::*;
 use super::{ApiError, Service, auth, not_found};
@@ -18,7 +23,8 @@ use crate::control::ArmKnowledge;
 use crate::control::feasibility::{FeasibilitySettings, build_map};
 use crate::control::follower::{FollowerSettings, random_starts, reach};
 use crate::ident::gp::FitOptions;
-use crate::ident::identify::{self, IdentSettings, Identified};
+use crate::ident::identify::{self, IdentError, IdentSettings, Identified};
+use crate::ident::reident::{ReidentSettings, reidentify_cancellable};
 use crate::ident::targets::GridSpec;
 use crate::sim::Plant;
 use crate::store::{JobRow, NewVersion, ReachRow, now_rfc3339};
@@ -143,32 +149,88 @@ fn sha256_hex(bytes: &[u8]) -> String {
         .collect()
 }
 
-/// The identification itself (blocking; run on the identification pool).
+/// What an identification job produced.
+struct Outcome {
+    identified: Identified,
+    /// The protocol that was run (`full`, or `reduced` for a re-identification that the
+    /// check targets accepted) and why.
+    protocol: String,
+    reason: String,
+    /// Re-identification figures for the version's metrics (check errors, time).
+    reident: Option<serde_json::Value>,
+}
+
+/// The identification itself (blocking; run on the identification pool), on `plant`, the
+/// patient's arm for the session. With a parent version, the re-identification of
+/// [`crate::ident::reident`] (default settings, with `settings` as its full protocol);
+/// without, the full protocol. Either stops with [`IdentError::Cancelled`] within about
+/// one target once the job's cancel flag is set.
 fn run_identification(
     plant: &Plant,
     group_names: &[String],
     settings: &IdentSettings,
     parent: Option<&Identified>,
+    ordinal: i64,
     live: &JobLive,
-) -> Result<Identified, String> {
-    let groups = identify::stim_groups(plant.model(), group_names).map_err(|e| e.to_string())?;
-    let data = identify::collect(plant, settings, &groups, &|done, total| {
+) -> Result<Outcome, IdentError> {
+    let progress = |done: usize, total: usize| {
         live.done.store(done, Ordering::Relaxed);
         live.total.store(total, Ordering::Relaxed);
-    })
-    .map_err(|e| e.to_string())?;
-    if live.cancelled.load(Ordering::SeqCst) {
-        return Err("cancelled".into());
+    };
+    let options = FitOptions::default();
+    match parent {
+        Some(previous) => {
+            let reident = ReidentSettings {
+                full: settings.clone(),
+                ..ReidentSettings::default()
+            };
+            let r = reidentify_cancellable(
+                plant.model(),
+                plant,
+                previous,
+                &reident,
+                &options,
+                &progress,
+                &live.cancelled,
+            )?;
+            let finite = |v: f64| v.is_finite().then_some(v);
+            Ok(Outcome {
+                protocol: r.protocol.as_str().into(),
+                reason: format!("session {ordinal}: {}", r.reason),
+                reident: Some(serde_json::json!({
+                    "check_error": finite(r.check_error),
+                    "stale_check_error": finite(r.stale_check_error),
+                    "max_check_error": reident.max_check_error,
+                    "targets_run": r.targets_run,
+                    "patient_time_s": r.patient_time_s,
+                    "full_patient_time_s": r.full_patient_time_s,
+                })),
+                identified: r.identified,
+            })
+        }
+        None => {
+            let groups = identify::stim_groups(plant.model(), group_names)?;
+            let data = identify::collect_cancellable(
+                plant,
+                settings,
+                &groups,
+                &progress,
+                &live.cancelled,
+            )?;
+            if live.cancelled.load(Ordering::SeqCst) {
+                return Err(IdentError::Cancelled);
+            }
+            let identified = identify::fit(plant.model(), settings, &groups, data, &options, None)?;
+            Ok(Outcome {
+                identified,
+                protocol: "full".into(),
+                reason: format!(
+                    "session {ordinal}: first identification of the patient (no previous model)"
+                ),
+                reident: None,
+            })
+        }
     }
-    identify::fit(
-        plant.model(),
-        settings,
-        &groups,
-        data,
-        &FitOptions::default(),
-        parent,
-    )
-    .map_err(|e| e.to_string())
 }
 
 impl Service {
@@ -210,11 +272,13 @@ impl Service {
             held_out_per_axis: opts.held_out_per_axis.unwrap_or(3),
             ..IdentSettings::default()
         };
+        // What the job will run; a re-identification names the protocol it kept (reduced
+        // or full) and why when it ends.
         let (protocol, reason) = match &parent {
             Some(p) => (
-                "full+prior",
+                "reident",
                 format!(
-                    "session {}: re-identification with the full protocol, each fit starting from version {}'s posterior",
+                    "session {}: re-identification from version {}: the reduced protocol, or the full one if its check targets ask for it",
                     row.ordinal, p.id
                 ),
             ),
@@ -256,7 +320,7 @@ impl Service {
             Some(p) => Some(self.load_ident(&p.id).await?),
             None => None,
         };
-        let arm = self.patient_arm(&patient).await?;
+        let arm = self.session_arm(&patient, &row).await?;
         let (progress, _) = tokio::sync::watch::channel(JobProgress {
             status: "queued".into(),
             done: 0,
@@ -279,8 +343,7 @@ impl Service {
         let patient_id = row.patient_id.clone();
         let clinic_id = caller.clinic_id.clone();
         let parent_id = job.parent_version_id.clone();
-        let protocol = job.protocol.clone();
-        let reason = job.reason.clone();
+        let ordinal = row.ordinal;
         tokio::spawn(async move {
             let finish = |status: &str, version: Option<String>, error: Option<String>| {
                 let p = live.progress.borrow().clone();
@@ -341,13 +404,22 @@ impl Service {
             let plant = arm.plant.clone();
             let live2 = live.clone();
             let settings2 = settings.clone();
+            // Err((cancelled, why)).
             let result = tokio::task::spawn_blocking(move || {
                 pool.install(|| {
-                    run_identification(&plant, &groups, &settings2, parent_ident.as_deref(), &live2)
+                    run_identification(
+                        &plant,
+                        &groups,
+                        &settings2,
+                        parent_ident.as_deref(),
+                        ordinal,
+                        &live2,
+                    )
                 })
             })
             .await
-            .unwrap_or_else(|e| Err(format!("the job panicked: {e}")));
+            .map_err(|e| (false, format!("the job panicked: {e}")))
+            .and_then(|r| r.map_err(|e| (matches!(e, IdentError::Cancelled), e.to_string())));
             finished.store(true, Ordering::SeqCst);
             let _ = poller.await;
             service
@@ -355,13 +427,17 @@ impl Service {
                 .ident_jobs_running
                 .fetch_sub(1, Ordering::Relaxed);
             match result {
-                Ok(id) => {
-                    let metrics = serde_json::json!({
+                Ok(outcome) => {
+                    let id = outcome.identified;
+                    let mut metrics = serde_json::json!({
                         "validation": id.validation,
                         "targets_used": id.targets_used,
                         "targets_flagged": id.targets_flagged,
                         "held_out": id.data.held_out.len(),
                     });
+                    if let (Some(m), Some(r)) = (metrics.as_object_mut(), outcome.reident) {
+                        m.insert("reident".into(), r);
+                    }
                     let data_json = serde_json::to_string(&id.data).unwrap_or_default();
                     let version = NewVersion {
                         id: auth::new_id("mv"),
@@ -370,8 +446,8 @@ impl Service {
                         parent_version_id: parent_id,
                         session_id: session.clone(),
                         job_id: job_id.clone(),
-                        protocol,
-                        reason,
+                        protocol: outcome.protocol,
+                        reason: outcome.reason,
                         data_hash: sha256_hex(data_json.as_bytes()),
                         model_hash: id.model_hash.clone(),
                         metrics_json: metrics.to_string(),
@@ -407,8 +483,8 @@ impl Service {
                         }
                     }
                 }
-                Err(why) => {
-                    let cancelled = live.cancelled.load(Ordering::SeqCst);
+                Err((cancelled, why)) => {
+                    let cancelled = cancelled || live.cancelled.load(Ordering::SeqCst);
                     let status = if cancelled { "cancelled" } else { "failed" };
                     if !cancelled {
                         tracing::warn!(job = %job_id, error = %why, "identification failed");
@@ -675,7 +751,7 @@ impl Service {
         )
         .await;
         let ident = self.load_ident(&version).await?;
-        let arm = self.patient_arm(&patient).await?;
+        let arm = self.session_arm(&patient, &row).await?;
         let service = self.clone();
         let run_id = run.id.clone();
         tokio::spawn(async move {

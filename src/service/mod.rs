@@ -12,7 +12,10 @@ pub mod metrics;
 pub mod session;
 pub mod types;
 
+use crate::control::assist::AssistSettings;
 use crate::ident::identify::{Identified, stim_groups};
+use crate::model::Model;
+use crate::physio::{PatientProfile, PhysioError, VirtualPatient};
 use crate::sim::Plant;
 use crate::stim::{ChannelRecruitment, Recruitment};
 use crate::store::{PatientRow, SessionRow, Store, StoreError, now_rfc3339};
@@ -21,7 +24,7 @@ use engine::{EmgSetup, EngineError, EngineSpec, EngineState};
 use session::{ActorInit, Msg, PatientArm, SessionHandle, StopReason, Stopped};
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, Weak};
 use tokio::sync::oneshot;
 use types::*;
 
@@ -131,6 +134,9 @@ pub struct Service {
     pub metrics: Arc<metrics::Metrics>,
     sessions: Mutex<HashMap<String, Arc<SessionHandle>>>,
     arms: Mutex<HashMap<String, Arc<(Arc<Plant>, Arc<Vec<f64>>)>>>,
+    /// Strength-scaled arms of the sessions' patients, by model and strengths (shared by
+    /// the sessions and jobs that use them, dropped with the last).
+    day_arms: Mutex<HashMap<String, (Weak<Plant>, Weak<Vec<f64>>)>>,
     jobs: jobs::Jobs,
     shutdown: tokio::sync::watch::Sender<bool>,
     draining: AtomicBool,
@@ -214,6 +220,50 @@ fn check_recruitment(r: &[ChannelRecruitment], groups: usize) -> Result<(), ApiE
     Ok(())
 }
 
+/// A profile error as a 400 naming the field under `profile`.
+fn profile_error(e: PhysioError) -> ApiError {
+    let inner = match &e {
+        PhysioError::Parse { field, .. }
+        | PhysioError::OutOfRange { field, .. }
+        | PhysioError::UnknownMuscle { field, .. }
+        | PhysioError::Shape { field, .. }
+        | PhysioError::NonFinite { field } => field.trim_matches('.').to_string(),
+        PhysioError::Sim(_) => String::new(),
+    };
+    let field = if inner.is_empty() {
+        "profile".to_string()
+    } else {
+        format!("profile.{inner}")
+    };
+    ApiError::invalid(field, e.to_string())
+}
+
+/// Check a patient's profile against their model; the JSON to store.
+fn check_profile(profile: &serde_json::Value, model: &Model) -> Result<String, ApiError> {
+    let text = profile.to_string();
+    PatientProfile::from_json(&text)
+        .and_then(|p| p.validate_for(model))
+        .map_err(profile_error)?;
+    Ok(text)
+}
+
+/// The patient's profile for their `ordinal`-th session (1, 2, ...): the stored one
+/// advanced `ordinal − 1` times (`PatientProfile::advance`, seeded, so the same every
+/// time).
+fn day_profile(base: &PatientProfile, ordinal: i64) -> PatientProfile {
+    let mut p = base.clone();
+    for _ in 1..ordinal.max(1) {
+        p = p.advance();
+    }
+    p
+}
+
+fn check_assist_gain(gain: f64) -> Result<(), ApiError> {
+    AssistSettings { gain }
+        .validate()
+        .map_err(|e| ApiError::invalid("assist_gain", e.to_string()))
+}
+
 impl Service {
     /// Start the service on an open store: fail the jobs a stopped server left behind and
     /// reload the open sessions.
@@ -225,6 +275,7 @@ impl Service {
             metrics: Arc::new(metrics::Metrics::default()),
             sessions: Mutex::new(HashMap::new()),
             arms: Mutex::new(HashMap::new()),
+            day_arms: Mutex::new(HashMap::new()),
             shutdown,
             draining: AtomicBool::new(false),
         });
@@ -513,14 +564,51 @@ impl Service {
         Ok(built)
     }
 
-    /// The patient's arm for a session (the seam of `physio`, see [`PatientArm`]).
-    async fn patient_arm(&self, p: &PatientRow) -> Result<Arc<PatientArm>, ApiError> {
-        let a = self.arm_plant(&p.model).await?;
-        Ok(Arc::new(PatientArm {
-            plant: a.0.clone(),
-            x_rest: a.1.clone(),
-            profile_json: p.profile_json.clone(),
-        }))
+    /// The patient's arm for a session ([`PatientArm`]): with the day's profile stored in
+    /// the session's configuration, the model compiled with that profile's strengths
+    /// (`VirtualPatient::arm`) and its passive equilibrium; without one, the model's arm.
+    async fn session_arm(
+        &self,
+        p: &PatientRow,
+        row: &SessionRow,
+    ) -> Result<Arc<PatientArm>, ApiError> {
+        let cfg: SessionConfig =
+            serde_json::from_str(&row.config_json).map_err(|e| corrupt("config", e))?;
+        let base = self.arm_plant(&p.model).await?;
+        let Some(profile) = cfg.profile else {
+            return Ok(Arc::new(PatientArm {
+                plant: base.0.clone(),
+                x_rest: base.1.clone(),
+            }));
+        };
+        let model = base.0.model();
+        let patient = VirtualPatient::new(model, &profile, cfg.h_s).map_err(profile_error)?;
+        let key = format!("{}:{:?}", p.model, patient.strength());
+        let cached = self
+            .day_arms
+            .lock()
+            .ok()
+            .and_then(|m| m.get(&key).and_then(|(a, b)| a.upgrade().zip(b.upgrade())));
+        let (plant, x_rest) = match cached {
+            Some(a) => a,
+            None => {
+                let model = model.clone();
+                let built = tokio::task::spawn_blocking(move || -> Result<_, String> {
+                    let plant = patient.arm(&model).map_err(|e| e.to_string())?;
+                    let eq = plant.passive_equilibrium(None).map_err(|e| e.to_string())?;
+                    Ok((Arc::new(plant), Arc::new(eq.x)))
+                })
+                .await
+                .map_err(|e| ApiError::Internal(e.to_string()))?
+                .map_err(|e| ApiError::Internal(format!("the patient's arm: {e}")))?;
+                if let Ok(mut m) = self.day_arms.lock() {
+                    m.retain(|_, (a, _)| a.strong_count() > 0);
+                    m.insert(key, (Arc::downgrade(&built.0), Arc::downgrade(&built.1)));
+                }
+                built
+            }
+        };
+        Ok(Arc::new(PatientArm { plant, x_rest }))
     }
 
     pub async fn create_patient(
@@ -549,13 +637,17 @@ impl Service {
         check_recruitment(&recruitment, groups.len())?;
         let emg = req.emg.unwrap_or_else(|| EmgSetup::default_for(&groups));
         emg.validate(&groups)?;
+        let profile_json = match &req.profile {
+            Some(p) => Some(check_profile(p, arm.0.model())?),
+            None => None,
+        };
         let now = now_rfc3339();
         let row = PatientRow {
             id: auth::new_id("pat"),
             clinic_id: caller.clinic_id.clone(),
             name: req.name,
             model,
-            profile_json: req.profile.map(|p| p.to_string()),
+            profile_json,
             safety_limits_json: serde_json::to_string(&limits).unwrap_or_default(),
             recruitment_json: serde_json::to_string(&recruitment).unwrap_or_default(),
             stim_groups_json: serde_json::to_string(&groups).unwrap_or_default(),
@@ -613,11 +705,18 @@ impl Service {
         if let Some(e) = &req.emg {
             e.validate(&s.groups)?;
         }
+        let profile_json = match &req.profile {
+            Some(p) => Some(check_profile(
+                p,
+                self.arm_plant(&row.model).await?.0.model(),
+            )?),
+            None => None,
+        };
         if let Some(n) = req.name {
             row.name = n;
         }
-        if let Some(p) = req.profile {
-            row.profile_json = Some(p.to_string());
+        if let Some(p) = profile_json {
+            row.profile_json = Some(p);
         }
         if let Some(l) = req.safety_limits {
             row.safety_limits_json = serde_json::to_string(&l).unwrap_or_default();
@@ -672,6 +771,10 @@ impl Service {
             h_s: cfg.h_s,
             aux_steps: 100,
             goal_wrist_m: cfg.goal_wrist_m,
+            assist: AssistSettings {
+                gain: cfg.assist_gain,
+            },
+            profile: cfg.profile.clone(),
         })
     }
 
@@ -698,7 +801,7 @@ impl Service {
         let cfg: SessionConfig =
             serde_json::from_str(&row.config_json).map_err(|e| corrupt("config", e))?;
         let spec = Arc::new(self.spec_for(&patient, &cfg)?);
-        let arm = self.patient_arm(&patient).await?;
+        let arm = self.session_arm(&patient, row).await?;
         let model = match &row.model_version_id {
             Some(v) => Some((v.clone(), self.load_ident(v).await?)),
             None => None,
@@ -767,10 +870,18 @@ impl Service {
                 "the patient has no model version yet: the first session must identify",
             ));
         }
-        let cfg = SessionConfig {
+        let assist_gain = req.assist_gain.unwrap_or(1.0);
+        check_assist_gain(assist_gain)?;
+        let base_profile = match &patient.profile_json {
+            Some(s) => Some(PatientProfile::from_json(s).map_err(|e| corrupt("profile", e))?),
+            None => None,
+        };
+        let mut cfg = SessionConfig {
             goal_wrist_m: req.goal_wrist_m,
             update_hz: 30.0,
             h_s: 0.003,
+            assist_gain,
+            profile: base_profile.clone(),
         };
         // Check the settings build an engine before anything is stored.
         self.spec_for(&patient, &cfg)?;
@@ -787,7 +898,10 @@ impl Service {
                 patient_id,
                 status,
                 model,
-                &serde_json::to_string(&cfg).unwrap_or_default(),
+                |ordinal| {
+                    cfg.profile = base_profile.as_ref().map(|p| day_profile(p, ordinal));
+                    serde_json::to_string(&cfg).unwrap_or_default()
+                },
             )
             .await?;
         self.audit(
@@ -865,6 +979,8 @@ impl Service {
             }
             None => (Vec::new(), EmgSetup::default_for(&[])),
         };
+        let cfg: SessionConfig =
+            serde_json::from_str(&row.config_json).map_err(|e| corrupt("config", e))?;
         let handle = if row.status == "closed" {
             None
         } else {
@@ -900,6 +1016,11 @@ impl Service {
             stim_groups: groups,
             emg_channels: emg.channel_groups.len(),
             emg_fs_hz: emg.fs_hz,
+            assist_gain: cfg.assist_gain,
+            profile: cfg
+                .profile
+                .as_ref()
+                .and_then(|p| serde_json::to_value(p).ok()),
             t_s: live.as_ref().map(|l| l.t_s),
             q_rad: live.as_ref().map(|l| l.q_rad.clone()),
             wrist_m: live.as_ref().map(|l| l.wrist_m),

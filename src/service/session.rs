@@ -20,15 +20,15 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Instant;
 use tokio::sync::{mpsc, oneshot};
 
-/// The patient's arm for one session. Today: the plant of the patient's model (shared by
-/// every session on that model) and its rest posture; the virtual patient's profile is
-/// carried verbatim. This is the seam of `physio`: the arm of a patient on a given day
-/// (model plus `physio::PatientProfile` for that session) is built here.
+/// The patient's arm for one session: the model compiled with the strengths of the day's
+/// virtual-patient profile (`physio::VirtualPatient::arm`; the model as it is without a
+/// profile), shared by the sessions and jobs on the same strengths, and its passive
+/// equilibrium. The rest of the patient (reflexes, fatigue) is the engine's
+/// `VirtualPatient`, built from the profile in the session's [`EngineSpec`].
 #[derive(Debug)]
 pub struct PatientArm {
     pub plant: Arc<Plant>,
     pub x_rest: Arc<Vec<f64>>,
-    pub profile_json: Option<String>,
 }
 
 /// A live summary of a session.
@@ -231,6 +231,15 @@ fn run(mut init: ActorInit, mut rx: mpsc::Receiver<Msg>) {
             record_fault(&init, &f);
             return serve_faulted(rx, f);
         }
+        if let Some(c) = engine.goal_choice() {
+            tracing::info!(
+                session = %init.session_id,
+                goal_wrist_m = ?c.goal.wrist_m,
+                postures_checked = c.checked,
+                settled_error_mm = c.settled_error_m * 1e3,
+                "goal chosen"
+            );
+        }
         let mut faulted = engine.fault().is_some();
         let mut last_snapshot = engine.updates();
         while let Some(msg) = rx.blocking_recv() {
@@ -367,6 +376,7 @@ fn serve_faulted(mut rx: mpsc::Receiver<Msg>, fault: String) {
                     updates: 0,
                     samples: 0,
                     placed: false,
+                    fitness: Vec::new(),
                 });
                 return;
             }

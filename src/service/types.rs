@@ -89,7 +89,10 @@ pub struct CreatePatient {
     /// The arm model: `default` (the embedded arm).
     #[serde(default)]
     pub model: Option<String>,
-    /// The virtual patient's profile (`physio::PatientProfile`), stored verbatim.
+    /// The virtual patient's profile (`physio::PatientProfile` JSON), checked against the
+    /// model (a bad value is a 400 naming `profile.<field>`) and stored verbatim. Session N
+    /// of the patient simulates this profile advanced N − 1 times (the drift between
+    /// sessions); without one, sessions simulate the model's arm as it is.
     #[serde(default)]
     #[schema(value_type = Option<Object>)]
     pub profile: Option<serde_json::Value>,
@@ -165,13 +168,30 @@ pub struct OpenSession {
     /// posture nearest the grid's centre.
     #[serde(default)]
     pub goal_wrist_m: Option<[f64; 3]>,
+    /// Weight g of the patient's voluntary excitation (from EMG) in the assist-as-needed
+    /// layer, u_fes = clamp(u_required − g·û_vol, 0, u_max): 1 credits it in full, 0 is
+    /// plain FES. In [0, 2]; default 1.
+    #[serde(default)]
+    pub assist_gain: Option<f64>,
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+fn one() -> f64 {
+    1.0
+}
+
+/// A session's fixed configuration, stored with it (so that it is the same after a
+/// restart).
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct SessionConfig {
     pub goal_wrist_m: Option<[f64; 3]>,
     pub update_hz: f64,
     pub h_s: f64,
+    #[serde(default = "one")]
+    pub assist_gain: f64,
+    /// The virtual patient's profile of this session: the patient's advanced
+    /// ordinal − 1 times.
+    #[serde(default)]
+    pub profile: Option<crate::physio::PatientProfile>,
 }
 
 #[derive(Debug, Serialize, ToSchema)]
@@ -197,6 +217,12 @@ pub struct Session {
     pub stim_groups: Vec<String>,
     pub emg_channels: usize,
     pub emg_fs_hz: f64,
+    /// Weight of the voluntary EMG in the assist-as-needed layer.
+    pub assist_gain: f64,
+    /// The virtual patient's profile this session simulates (the patient's advanced once
+    /// per earlier session); `null` without a profile.
+    #[schema(value_type = Option<Object>)]
+    pub profile: Option<serde_json::Value>,
     /// Simulator time (s), joint angles (rad) and wrist (m), when the session is live.
     pub t_s: Option<f64>,
     pub q_rad: Option<Vec<f64>>,

@@ -348,7 +348,9 @@ impl Store {
 
     // ---- sessions ----
 
-    /// Insert a session with the next ordinal of its patient.
+    /// Insert a session with the next ordinal of its patient; its configuration is
+    /// `config_json(ordinal)`, in the same transaction (the day's patient profile depends
+    /// on the ordinal).
     pub async fn insert_session(
         &self,
         id: &str,
@@ -356,7 +358,7 @@ impl Store {
         patient_id: &str,
         status: &str,
         model_version_id: Option<&str>,
-        config_json: &str,
+        config_json: impl FnOnce(i64) -> String,
     ) -> R<SessionRow> {
         let mut tx = self.write.begin().await?;
         let ordinal: i64 =
@@ -364,6 +366,7 @@ impl Store {
                 .bind(patient_id)
                 .fetch_one(&mut *tx)
                 .await?;
+        let config_json = config_json(ordinal);
         let opened_at = now_rfc3339();
         sqlx::query(
             "INSERT INTO sessions (id, clinic_id, patient_id, ordinal, status, model_version_id, \
@@ -375,7 +378,7 @@ impl Store {
         .bind(ordinal)
         .bind(status)
         .bind(model_version_id)
-        .bind(config_json)
+        .bind(&config_json)
         .bind(&opened_at)
         .execute(&mut *tx)
         .await?;
@@ -387,7 +390,7 @@ impl Store {
             ordinal,
             status: status.into(),
             model_version_id: model_version_id.map(str::to_string),
-            config_json: config_json.into(),
+            config_json,
             state_json: None,
             fault: None,
             opened_at,
@@ -574,7 +577,8 @@ impl Store {
         Ok(r.rows_affected() == 1)
     }
 
-    /// The job's result, in one transaction: the new immutable version, the job succeeded,
+    /// The job's result, in one transaction: the new immutable version, the job succeeded
+    /// (with the protocol the version names: a re-identification decides it as it runs),
     /// and the session using the version. Nothing is written if the job had ended
     /// (cancelled) meanwhile; returns whether it was written.
     pub async fn complete_job(&self, v: &NewVersion) -> R<bool> {
@@ -610,10 +614,12 @@ impl Store {
         .await?;
         sqlx::query(
             "UPDATE ident_jobs SET status = 'succeeded', model_version_id = ?, finished_at = ?, \
-             progress_done = progress_total WHERE id = ?",
+             progress_done = progress_total, protocol = ?, reason = ? WHERE id = ?",
         )
         .bind(&v.id)
         .bind(&now)
+        .bind(&v.protocol)
+        .bind(&v.reason)
         .bind(&v.job_id)
         .execute(&mut *tx)
         .await?;
