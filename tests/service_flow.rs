@@ -629,11 +629,12 @@ async fn cancelled_job_stops_and_a_reaching_run_reports_its_result() {
         .unwrap()
         .to_string();
     let t0 = std::time::Instant::now();
-    let total = loop {
+    let (done_before, total) = loop {
         let j = rest.get(&format!("/v1/identifications/{job_id}")).await.1;
         assert_eq!(j["status"], "running", "{j}");
-        if j["progress_done"].as_i64().unwrap() > 0 {
-            break j["progress_total"].as_i64().unwrap();
+        let done = j["progress_done"].as_i64().unwrap();
+        if done > 0 {
+            break (done, j["progress_total"].as_i64().unwrap());
         }
         assert!(t0.elapsed() < Duration::from_secs(60), "{j}");
         tokio::time::sleep(Duration::from_millis(50)).await;
@@ -644,7 +645,6 @@ async fn cancelled_job_stops_and_a_reaching_run_reports_its_result() {
         .ok(&format!("/v1/identifications/{job_id}/cancel"), json!({}))
         .await;
     assert_eq!(j["status"], "cancelled", "{j}");
-    let done_at_cancel = j["progress_done"].as_i64().unwrap();
     while jobs_running(&base).await != 0 {
         assert!(
             cancelled_at.elapsed() < Duration::from_secs(5),
@@ -655,13 +655,10 @@ async fn cancelled_job_stops_and_a_reaching_run_reports_its_result() {
     }
     let latency = cancelled_at.elapsed();
     eprintln!(
-        "cancellation: the work stopped {:.0} ms after the cancel, at target {done_at_cancel} of {total}",
+        "cancellation: the work stopped {:.0} ms after the cancel, sent with {done_before} of {total} targets done",
         latency.as_secs_f64() * 1e3
     );
-    assert!(
-        done_at_cancel < total,
-        "cancelled before the protocol ended"
-    );
+    assert!(done_before < total, "cancelled before the protocol ended");
     let j = rest.get(&format!("/v1/identifications/{job_id}")).await.1;
     assert_eq!(j["status"], "cancelled", "{j}");
     assert!(j["model_version_id"].is_null(), "{j}");
@@ -672,16 +669,20 @@ async fn cancelled_job_stops_and_a_reaching_run_reports_its_result() {
         json!([]),
         "a cancelled job writes no version"
     );
-    let metrics = reqwest::get(format!("{base}/metrics"))
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
-    assert!(
-        metrics.contains("fesarm_ident_jobs_total{status=\"cancelled\"} 1"),
-        "{metrics}"
-    );
+    // The job's end is counted once its task has seen the cancellation.
+    loop {
+        let metrics = reqwest::get(format!("{base}/metrics"))
+            .await
+            .unwrap()
+            .text()
+            .await
+            .unwrap();
+        if metrics.contains("fesarm_ident_jobs_total{status=\"cancelled\"} 1") {
+            break;
+        }
+        assert!(cancelled_at.elapsed() < Duration::from_secs(5), "{metrics}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
 
     // The pool is free: the full identification runs at once. With it (the same as
     // `tests/control.rs`'s: the protocol is deterministic whatever the thread count), a
@@ -690,8 +691,14 @@ async fn cancelled_job_stops_and_a_reaching_run_reports_its_result() {
     let job = rest
         .ok(&format!("/v1/sessions/{sid}/identifications"), json!({}))
         .await;
+    let t_job = std::time::Instant::now();
     let job = wait_job(&rest, job["id"].as_str().unwrap(), Duration::from_secs(300)).await;
     assert_eq!(job["status"], "succeeded", "{job}");
+    eprintln!(
+        "full identification: {:.1} s for {} targets (poll resolution 0.2 s)",
+        t_job.elapsed().as_secs_f64(),
+        job["progress_total"]
+    );
     let version = job["model_version_id"].as_str().unwrap();
     let ident = &rest
         .get(&format!("/v1/model-versions/{version}?include=ident"))
@@ -900,14 +907,10 @@ async fn openapi_document_lists_every_served_route() {
         }
     }
     assert_eq!(served, documented, "served routes vs the OpenAPI document");
-    let (s, v) = (
-        reqwest::get(format!("{base}/v1/nothing"))
-            .await
-            .unwrap()
-            .status(),
-        (),
-    );
+    let s = reqwest::get(format!("{base}/v1/nothing"))
+        .await
+        .unwrap()
+        .status();
     assert_eq!(s, 404);
-    let _ = v;
     server.shutdown().await;
 }

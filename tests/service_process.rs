@@ -176,11 +176,8 @@ async fn sigkill_mid_job_then_restart_and_sigterm_drain() {
             .success()
     );
     let mut last = None;
-    loop {
-        match updates.message().await {
-            Ok(Some(u)) => last = Some(u),
-            Ok(None) | Err(_) => break,
-        }
+    while let Ok(Some(u)) = updates.message().await {
+        last = Some(u);
     }
     let last = last.expect("updates after SIGTERM");
     assert_eq!(last.reason, pb::UpdateReason::Drain as i32, "{last:?}");

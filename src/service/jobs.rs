@@ -420,12 +420,13 @@ impl Service {
             .await
             .map_err(|e| (false, format!("the job panicked: {e}")))
             .and_then(|r| r.map_err(|e| (matches!(e, IdentError::Cancelled), e.to_string())));
-            finished.store(true, Ordering::SeqCst);
-            let _ = poller.await;
+            // The work has ended (the gauge counts jobs using the pool).
             service
                 .metrics
                 .ident_jobs_running
                 .fetch_sub(1, Ordering::Relaxed);
+            finished.store(true, Ordering::SeqCst);
+            let _ = poller.await;
             match result {
                 Ok(outcome) => {
                     let id = outcome.identified;
@@ -708,7 +709,7 @@ impl Service {
             }
         }
         let counts = req.feasibility_counts.unwrap_or([6, 5, 4]);
-        if counts.iter().any(|&c| c == 0) || counts.iter().product::<usize>() > 2000 {
+        if counts.contains(&0) || counts.iter().product::<usize>() > 2000 {
             return Err(ApiError::invalid(
                 "feasibility_counts",
                 "each ≥ 1, at most 2000 points",

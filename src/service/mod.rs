@@ -129,14 +129,18 @@ impl Default for ServiceOptions {
     }
 }
 
+/// A compiled arm and its passive equilibrium state.
+type ArmPlant = (Arc<Plant>, Arc<Vec<f64>>);
+type WeakArm = (Weak<Plant>, Weak<Vec<f64>>);
+
 pub struct Service {
     pub store: Store,
     pub metrics: Arc<metrics::Metrics>,
     sessions: Mutex<HashMap<String, Arc<SessionHandle>>>,
-    arms: Mutex<HashMap<String, Arc<(Arc<Plant>, Arc<Vec<f64>>)>>>,
+    arms: Mutex<HashMap<String, Arc<ArmPlant>>>,
     /// Strength-scaled arms of the sessions' patients, by model and strengths (shared by
     /// the sessions and jobs that use them, dropped with the last).
-    day_arms: Mutex<HashMap<String, (Weak<Plant>, Weak<Vec<f64>>)>>,
+    day_arms: Mutex<HashMap<String, WeakArm>>,
     jobs: jobs::Jobs,
     shutdown: tokio::sync::watch::Sender<bool>,
     draining: AtomicBool,
@@ -464,12 +468,12 @@ impl Service {
                 ));
             }
             (Role::Device, Some(s)) => {
-                if self.store.session(clinic_id, s).await?.is_none() {
-                    return Err(ApiError::invalid(
+                self.store.session(clinic_id, s).await?.ok_or_else(|| {
+                    ApiError::invalid(
                         "session_id",
                         format!("no session `{s}` in clinic `{clinic_id}`"),
-                    ));
-                }
+                    )
+                })?;
             }
             (_, Some(_)) => {
                 return Err(ApiError::invalid(
@@ -539,7 +543,7 @@ impl Service {
 
     // ---- patients ----
 
-    async fn arm_plant(&self, model: &str) -> Result<Arc<(Arc<Plant>, Arc<Vec<f64>>)>, ApiError> {
+    async fn arm_plant(&self, model: &str) -> Result<Arc<ArmPlant>, ApiError> {
         if let Some(a) = self.arms.lock().ok().and_then(|m| m.get(model).cloned()) {
             return Ok(a);
         }
