@@ -75,7 +75,7 @@ impl Default for RehabSettings {
             // Reaches of 20 cm or more; at 25 cm the starts crowd the top of the map
             // (the hand at shoulder height), where the weak patient drops the arm.
             min_start_distance_m: 0.20,
-            // The issue-4 reaching target (tests/control.rs, README's Control section).
+            // The issue-4 reaching target (tests/it/control.rs, README's Control section).
             target_grid: [8, 8, 1],
             ident: IdentSettings::default(),
             // The clinic's bar for keeping a reduced model: within 15 % on the check

@@ -60,7 +60,7 @@ pub const DEFAULT_ARM_JSON: &str = include_str!("default_arm.json");
 
 /// The embedded default arm.
 pub fn default_model() -> Model {
-    // The text is compiled in and `tests/default_model.rs` proves it parses and validates.
+    // The text is compiled in and `tests/it/default_model.rs` proves it parses and validates.
     Model::from_json(DEFAULT_ARM_JSON).expect("the embedded default_arm.json is a valid model")
 }
 

@@ -232,7 +232,7 @@ pub struct GoalChoice {
 /// [`GOAL_CHECK_S`] by the session's own loop (this engine: controller, EMG layer with no
 /// voluntary EMG, recruitment, limiter, patient): the first whose settled error is within
 /// [`GOAL_TOLERANCE_M`], else the best held. Not every identification posture can be held
-/// by the static controller on its models (the feasibility map of `tests/control.rs`
+/// by the static controller on its models (the feasibility map of `tests/it/control.rs`
 /// holds a fifth of its grid); on a 27-target identification of the default arm the
 /// posture nearest the centre settles 70 mm off (the same in `ClosedLoop`), the third
 /// nearest within 3 mm.

@@ -3,11 +3,9 @@
 //! after the restart), and SIGTERM drains (a final zero-stimulation update on the EMG
 //! stream, exit within 5 s).
 
-mod service_common;
-
+use crate::service_common::*;
 use fesarm::api::grpc::pb;
 use serde_json::json;
-use service_common::*;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 

@@ -1,7 +1,6 @@
 //! The simulator against DAS3's own reference outputs (`../shared/reference/das3`).
 
-mod common;
-use common::*;
+use crate::common::*;
 #[allow(unused_imports)]
 use fesarm::sim::Plant;
 use fesarm::sim::{Loads, Stepper};

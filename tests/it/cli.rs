@@ -1,8 +1,7 @@
 //! The `fesarm` binary end to end: simulate, inspect, import, and every bad input of the
 //! simulator issue giving a clear error that names the field (exit code 2, no panic).
 
-mod common;
-use common::*;
+use crate::common::*;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 

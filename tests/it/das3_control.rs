@@ -2,9 +2,7 @@
 //! Schearer channels, the controller on an identification of DAS3. Skips when the DAS3
 //! files are absent.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use fesarm::control::ArmKnowledge;
 use fesarm::control::feasibility::{FeasibilitySettings, build_map};
 use fesarm::control::follower::{FollowerSettings, random_starts, reach, summarise};

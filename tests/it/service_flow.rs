@@ -3,11 +3,9 @@
 //! limits, re-identification with lineage), cross-clinic access, sequence numbers, a stall,
 //! a simulator fault, and bad inputs leaving the session unchanged.
 
-mod service_common;
-
+use crate::service_common::*;
 use fesarm::api::grpc::pb;
 use serde_json::{Value, json};
-use service_common::*;
 use std::time::Duration;
 
 async fn start(dir: &TempDir) -> fesarm::api::Running {
@@ -685,7 +683,7 @@ async fn cancelled_job_stops_and_a_reaching_run_reports_its_result() {
     }
 
     // The pool is free: the full identification runs at once. With it (the same as
-    // `tests/control.rs`'s: the protocol is deterministic whatever the thread count), a
+    // `tests/it/control.rs`'s: the protocol is deterministic whatever the thread count), a
     // reaching run on the 960-point map to that test's target, grid point (8, 8, 1), from a
     // seeded random start at least 25 cm away.
     let job = rest
