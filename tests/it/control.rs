@@ -36,6 +36,13 @@ fn identified() -> &'static Identified {
     })
 }
 
+/// Issue 3's held-out validation on the default arm (the identification the control
+/// tests share).
+#[test]
+fn held_out_validation_on_the_default_arm() {
+    crate::common::check_held_out_validation(identified());
+}
+
 /// The default arm with its thoracohumeral joint split, DAS3-fashion, into one joint per
 /// rotation over bodiless intermediate frames, and without the thorax–humerus landmark.
 fn split_shoulder_plant() -> Plant {

@@ -1,6 +1,6 @@
 //! Issue 4's DAS3 acceptance: quasi-static reaching on DAS3 (`../shared`) with the 9
-//! Schearer channels, the controller on an identification of DAS3. Skips when the DAS3
-//! files are absent.
+//! Schearer channels, the controller on an identification of DAS3, whose held-out
+//! validation (issue 3) is checked on the way. Skips when the DAS3 files are absent.
 
 use crate::common::*;
 use fesarm::control::ArmKnowledge;
@@ -59,6 +59,7 @@ fn das3_quasi_static_reaches_end_within_three_centimetres() {
         None,
     )
     .unwrap();
+    check_held_out_validation(&id);
     let k = ArmKnowledge::new(&id, &plant).unwrap();
     let fs = FeasibilitySettings::default();
     let map = build_map(&plant, &id, &k, &fs, &|_, _| {}).unwrap();
