@@ -134,3 +134,44 @@ pub fn check_held_out_validation(id: &fesarm::ident::identify::Identified) {
         "semiparametric {semi:.3} > parametric {parametric:.3}"
     );
 }
+
+/// Issue 4's reaching acceptance on one arm: the 960-point feasibility map, the target at
+/// `grid` (x, y, z indices) held, 20 distinct random starts at least 25 cm away, each
+/// reached along a planned path (in parallel). Returns the map and the per-reach results.
+pub fn reaches_to_grid_target(
+    plant: &Plant,
+    id: &fesarm::ident::identify::Identified,
+    k: &fesarm::control::ArmKnowledge,
+    grid: [usize; 3],
+) -> (
+    fesarm::control::feasibility::FeasibilityMap,
+    Vec<fesarm::control::follower::ReachResult>,
+    [f64; 3],
+) {
+    use fesarm::control::feasibility::{FeasibilitySettings, build_map};
+    use fesarm::control::follower::{FollowerSettings, random_starts, reach};
+    use rayon::prelude::*;
+    let fs = FeasibilitySettings::default();
+    let map = build_map(plant, id, k, &fs, &|_, _| {}).unwrap();
+    assert_eq!(map.points.len(), 960);
+    let [cx, cy, _] = fs.grid.counts;
+    let [i, j, l] = grid;
+    let target = &map.points[(l * cy + j) * cx + i];
+    assert!(
+        target.feasible,
+        "the target is not held: {:?}",
+        target.reason
+    );
+    let target_m = target.wrist_m;
+    let follow = FollowerSettings::default();
+    let starts = random_starts(&map, target_m, 0.25, 20, 1, &follow.path).unwrap();
+    let results: Vec<_> = starts
+        .par_iter()
+        .map(|&s| reach(plant, k, &map, s, target_m, &follow).unwrap())
+        .collect();
+    for r in &results {
+        let d = fesarm::sim::kinematics::distance_m(&r.start_m, &target_m);
+        assert!(d >= 0.25, "{:?}", r.start_m);
+    }
+    (map, results, target_m)
+}

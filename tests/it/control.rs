@@ -2,7 +2,7 @@
 //! default arm, with an identification of it as the controller's knowledge.
 
 use fesarm::control::feasibility::{FeasibilitySettings, build_map, hold_error};
-use fesarm::control::follower::{FollowerSettings, random_starts, reach, summarise};
+use fesarm::control::follower::{FollowerSettings, reach, summarise};
 use fesarm::control::ik::{arm_dofs, wrist_ik};
 use fesarm::control::statics::{ClosedLoop, LoopSettings, Pid, PidGains};
 use fesarm::control::{ArmKnowledge, ControlError, ControllerSettings, StaticController};
@@ -11,7 +11,6 @@ use fesarm::ident::identify::{self, IdentSettings, Identified};
 use fesarm::model::default_arm::default_model;
 use fesarm::sim::Plant;
 use fesarm::sim::kinematics::distance_m;
-use rayon::prelude::*;
 use std::sync::OnceLock;
 
 fn plant() -> Plant {
@@ -289,26 +288,8 @@ fn quasi_static_reaches_meet_the_acceptance() {
     let plant = plant();
     let id = identified();
     let k = ArmKnowledge::new(id, &plant).unwrap();
-    let fs = FeasibilitySettings::default();
-    let map = build_map(&plant, id, &k, &fs, &|_, _| {}).unwrap();
-    assert_eq!(map.points.len(), 960);
-    let [cx, cy, _] = fs.grid.counts;
-    let [i, j, l] = REACH_TARGET_GRID;
-    let target = &map.points[(l * cy + j) * cx + i];
-    assert!(
-        target.feasible,
-        "the target is not held: {:?}",
-        target.reason
-    );
-    let target_m = target.wrist_m;
-    let settings = FollowerSettings::default();
-    let starts = random_starts(&map, target_m, 0.25, 20, 1, &settings.path).unwrap();
-    let results: Vec<_> = starts
-        .par_iter()
-        .map(|&s| reach(&plant, &k, &map, s, target_m, &settings).unwrap())
-        .collect();
+    let (_, results, _) = crate::common::reaches_to_grid_target(&plant, id, &k, REACH_TARGET_GRID);
     for r in &results {
-        assert!(distance_m(&r.start_m, &target_m) >= 0.25, "{:?}", r.start_m);
         eprintln!(
             "start [{:+.3}, {:+.3}, {:+.3}]: final {:5.1} mm, path RMS {:5.1} mm, {}",
             r.start_m[0],

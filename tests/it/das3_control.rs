@@ -4,13 +4,11 @@
 
 use crate::common::*;
 use fesarm::control::ArmKnowledge;
-use fesarm::control::feasibility::{FeasibilitySettings, build_map};
-use fesarm::control::follower::{FollowerSettings, random_starts, reach, summarise};
+use fesarm::control::follower::summarise;
 use fesarm::control::ik::{arm_dofs, wrist_ik};
 use fesarm::ident::gp::FitOptions;
 use fesarm::ident::identify::{self, IdentSettings};
 use fesarm::sim::kinematics::distance_m;
-use rayon::prelude::*;
 
 /// The DAS3 target: the map's grid point (x, y, z index 11, 2, 4 of 12 × 10 × 8),
 /// [−0.0811, −0.0622, −0.2448] m, a forward reach to the midline: the hand 31 cm in front
@@ -61,26 +59,7 @@ fn das3_quasi_static_reaches_end_within_three_centimetres() {
     .unwrap();
     check_held_out_validation(&id);
     let k = ArmKnowledge::new(&id, &plant).unwrap();
-    let fs = FeasibilitySettings::default();
-    let map = build_map(&plant, &id, &k, &fs, &|_, _| {}).unwrap();
-    let [cx, cy, _] = fs.grid.counts;
-    let [i, j, l] = REACH_TARGET_GRID;
-    let target = &map.points[(l * cy + j) * cx + i];
-    assert!(
-        target.feasible,
-        "the target is not held: {:?}",
-        target.reason
-    );
-    let target_m = target.wrist_m;
-    let follow = FollowerSettings::default();
-    let starts = random_starts(&map, target_m, 0.25, 20, 1, &follow.path).unwrap();
-    let results: Vec<_> = starts
-        .par_iter()
-        .map(|&s| reach(&plant, &k, &map, s, target_m, &follow).unwrap())
-        .collect();
-    for r in &results {
-        assert!(distance_m(&r.start_m, &target_m) >= 0.25, "{:?}", r.start_m);
-    }
+    let (map, results, _) = reaches_to_grid_target(&plant, &id, &k, REACH_TARGET_GRID);
     let summary = summarise(&results, &k.group_names);
     eprintln!(
         "DAS3: {} of {} points feasible; final errors (mm) {:?}; median {:.1} mm, success {:.0} %",
