@@ -146,7 +146,6 @@ pub fn reaches_to_grid_target(
 ) -> (
     fesarm::control::feasibility::FeasibilityMap,
     Vec<fesarm::control::follower::ReachResult>,
-    [f64; 3],
 ) {
     use fesarm::control::feasibility::{FeasibilitySettings, build_map};
     use fesarm::control::follower::{FollowerSettings, random_starts, reach};
@@ -173,5 +172,5 @@ pub fn reaches_to_grid_target(
         let d = fesarm::sim::kinematics::distance_m(&r.start_m, &target_m);
         assert!(d >= 0.25, "{:?}", r.start_m);
     }
-    (map, results, target_m)
+    (map, results)
 }

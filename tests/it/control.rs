@@ -288,7 +288,7 @@ fn quasi_static_reaches_meet_the_acceptance() {
     let plant = plant();
     let id = identified();
     let k = ArmKnowledge::new(id, &plant).unwrap();
-    let (_, results, _) = crate::common::reaches_to_grid_target(&plant, id, &k, REACH_TARGET_GRID);
+    let (_, results) = crate::common::reaches_to_grid_target(&plant, id, &k, REACH_TARGET_GRID);
     for r in &results {
         eprintln!(
             "start [{:+.3}, {:+.3}, {:+.3}]: final {:5.1} mm, path RMS {:5.1} mm, {}",

@@ -59,7 +59,7 @@ fn das3_quasi_static_reaches_end_within_three_centimetres() {
     .unwrap();
     check_held_out_validation(&id);
     let k = ArmKnowledge::new(&id, &plant).unwrap();
-    let (map, results, _) = reaches_to_grid_target(&plant, &id, &k, REACH_TARGET_GRID);
+    let (map, results) = reaches_to_grid_target(&plant, &id, &k, REACH_TARGET_GRID);
     let summary = summarise(&results, &k.group_names);
     eprintln!(
         "DAS3: {} of {} points feasible; final errors (mm) {:?}; median {:.1} mm, success {:.0} %",
