@@ -480,7 +480,7 @@ async fn clinic_flow_streaming_lineage_cross_clinic_stall_fault_and_bad_input() 
         _ => panic!("{mv2}"),
     }
     eprintln!(
-        "re-identification: {protocol2} ({}), check error {:?} (stale model {stale:.3}), {} targets",
+        "re-identification: {protocol2} ({}), check error {} (stale model {stale:.3}), {} targets",
         mv2["reason"], r["check_error"], r["targets_run"]
     );
     // The second session's patient is the profile advanced once (seeded drift).
