@@ -169,6 +169,19 @@ impl Rest {
         assert_eq!(s, 200, "POST {path}: {v}");
         v
     }
+
+    /// A new patient with the default profile and its first session opened (which starts
+    /// the full identification): the patient, session and identification job ids.
+    pub async fn open_first_session(&self) -> (String, String, String) {
+        let id = |v: &Value, field: &str| v[field].as_str().unwrap().to_string();
+        let pid = id(&self.ok("/v1/patients", json!({"name": "p"})).await, "id");
+        let session = self
+            .ok(&format!("/v1/patients/{pid}/sessions"), json!({}))
+            .await;
+        let sid = id(&session, "id");
+        let job_id = id(&session, "identification_job_id");
+        (pid, sid, job_id)
+    }
 }
 
 /// Poll an identification job until it ends; the final job.

@@ -613,19 +613,8 @@ async fn cancelled_job_stops_and_a_reaching_run_reports_its_result() {
     let server = start(&dir).await;
     let base = format!("http://{}", server.http_addr);
     let rest = Rest::new(&base, &key);
-    let pid = rest.ok("/v1/patients", json!({"name": "p"})).await["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
     // The full protocol (64 + 27 targets, ~10 s of work): cancelled once it has started.
-    let session = rest
-        .ok(&format!("/v1/patients/{pid}/sessions"), json!({}))
-        .await;
-    let sid = session["id"].as_str().unwrap().to_string();
-    let job_id = session["identification_job_id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let (pid, sid, job_id) = rest.open_first_session().await;
     let t0 = std::time::Instant::now();
     let (done_before, total) = loop {
         let j = rest.get(&format!("/v1/identifications/{job_id}")).await.1;

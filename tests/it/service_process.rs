@@ -74,18 +74,7 @@ async fn sigkill_mid_job_then_restart_and_sigterm_drain() {
     // SIGKILL while the identification runs (the full 64-target protocol: ~10 s).
     let mut server = spawn_server(&dir, "first.log").await;
     let rest = Rest::new(&server.http, &key);
-    let pid = rest.ok("/v1/patients", json!({"name": "p"})).await["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
-    let session = rest
-        .ok(&format!("/v1/patients/{pid}/sessions"), json!({}))
-        .await;
-    let sid = session["id"].as_str().unwrap().to_string();
-    let job_id = session["identification_job_id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let (pid, sid, job_id) = rest.open_first_session().await;
     let t0 = Instant::now();
     loop {
         let j = rest.get(&format!("/v1/identifications/{job_id}")).await.1;
