@@ -26,21 +26,26 @@ pub fn progress_bar(what: &str, unit: &str, hidden: bool) -> indicatif::Progress
 pub fn identify(
     model_spec: &str,
     groups: &[String],
-    targets: usize,
+    targets: Option<usize>,
+    settings_file: Option<&Path>,
     out: &Path,
     json: bool,
 ) -> Result<(), CliError> {
-    if targets == 0 || targets > 100_000 {
-        return Err(CliError::Usage(format!(
-            "--targets {targets}: between 1 and 100000"
-        )));
+    let mut settings = match settings_file {
+        Some(path) => IdentSettings::from_json_overrides(&io::read_text(path)?)
+            .map_err(|e| CliError::Usage(format!("--settings {}: {e}", path.display())))?,
+        None => IdentSettings::default(),
+    };
+    if let Some(targets) = targets {
+        if targets == 0 || targets > 100_000 {
+            return Err(CliError::Usage(format!(
+                "--targets {targets}: between 1 and 100000"
+            )));
+        }
+        settings.grid.counts = GridSpec::with_total(targets).counts;
     }
     let plant = super::load_plant(model_spec)?;
     let groups = identify::stim_groups(plant.model(), groups)?;
-    let settings = IdentSettings {
-        grid: GridSpec::with_total(targets),
-        ..IdentSettings::default()
-    };
     let bar = progress_bar("PI protocol", "targets", json);
     let t0 = Instant::now();
     let data = identify::collect(&plant, &settings, &groups, &|done, total| {

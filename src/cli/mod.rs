@@ -75,9 +75,15 @@ pub enum Command {
         /// default: the 9 Schearer channels.
         #[arg(long, value_delimiter = ',')]
         groups: Vec<String>,
-        /// Number of training targets (a cubic grid: 64 → 4×4×4).
-        #[arg(long, default_value_t = 64)]
-        targets: usize,
+        /// Number of training targets (a cubic grid: 64 → 4×4×4); overrides the grid
+        /// counts of `--settings`. Default: 64, the thesis's grid.
+        #[arg(long)]
+        targets: Option<usize>,
+        /// JSON file of identification settings naming only what differs from Tables 5.1
+        /// and 5.2: `{"grid": {...}, "protocol": {...}, "held_out_per_axis": 3}` (the
+        /// fields of `settings` in an ident file).
+        #[arg(long)]
+        settings: Option<PathBuf>,
         #[arg(long)]
         out: PathBuf,
         /// Print the metrics as JSON.
@@ -171,9 +177,10 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             model,
             groups,
             targets,
+            settings,
             out,
             json,
-        } => ident::identify(&model, &groups, targets, &out, json),
+        } => ident::identify(&model, &groups, targets, settings.as_deref(), &out, json),
         Command::Predict { ident, q_rad } => ident::predict(&ident, &q_rad),
         Command::Model {
             what: ModelCommand::ImportDas3 { input, out },

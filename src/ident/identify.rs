@@ -38,6 +38,8 @@ pub enum IdentError {
     },
     #[error("identified model file is invalid: {0}")]
     Corrupt(String),
+    #[error("identification settings: {0}")]
+    Settings(String),
     #[error("the identified model belongs to model {found}, not {expected}")]
     WrongModel { expected: String, found: String },
     /// The caller's cancel flag was set ([`collect_cancellable`]).
@@ -193,6 +195,58 @@ impl Default for IdentSettings {
             held_out_per_axis: 3,
             training_subset: None,
         }
+    }
+}
+
+impl IdentSettings {
+    /// Settings from a JSON object naming only what differs from the defaults (Tables 5.1
+    /// and 5.2), e.g. `{"grid": {"counts": [6, 6, 6]}, "protocol": {"max_du_per_step": 0.005}}`.
+    /// The object is laid over the defaults' JSON and then read strictly, so a misspelt
+    /// field is an error naming it rather than a silent default. Stored identifications
+    /// are still read whole ([`Identified::from_json`]).
+    pub fn from_json_overrides(text: &str) -> Result<IdentSettings, IdentError> {
+        let bad = |e: serde_json::Error| IdentError::Settings(e.to_string());
+        let overrides: serde_json::Value = serde_json::from_str(text).map_err(bad)?;
+        if !overrides.is_object() {
+            return Err(IdentError::Settings("expected a JSON object".into()));
+        }
+        let mut merged = serde_json::to_value(IdentSettings::default()).map_err(bad)?;
+        overlay(&mut merged, overrides);
+        let settings: IdentSettings = serde_json::from_value(merged).map_err(bad)?;
+        settings.validate()?;
+        Ok(settings)
+    }
+
+    /// Every setting in range, before any simulation runs.
+    pub fn validate(&self) -> Result<(), IdentError> {
+        self.protocol.validate()?;
+        self.grid.validate()?;
+        if self.held_out_per_axis == 0 {
+            return Err(IdentError::Settings(
+                "held_out_per_axis: must be ≥ 1".into(),
+            ));
+        }
+        if self.training_subset == Some(0) {
+            return Err(IdentError::Settings("training_subset: must be ≥ 1".into()));
+        }
+        Ok(())
+    }
+}
+
+/// Lay `top` over `base`: objects merge key by key, anything else replaces.
+fn overlay(base: &mut serde_json::Value, top: serde_json::Value) {
+    match (base, top) {
+        (serde_json::Value::Object(b), serde_json::Value::Object(t)) => {
+            for (k, v) in t {
+                match b.get_mut(&k) {
+                    Some(slot) => overlay(slot, v),
+                    None => {
+                        b.insert(k, v);
+                    }
+                }
+            }
+        }
+        (slot, v) => *slot = v,
     }
 }
 
@@ -620,6 +674,49 @@ impl Identified {
                 expected: format!("{} ({h})", model.name),
                 found: format!("{} ({})", self.model_name, self.model_hash),
             })
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn settings_overrides_change_only_what_they_name() {
+        assert_eq!(
+            IdentSettings::from_json_overrides("{}").unwrap(),
+            IdentSettings::default()
+        );
+        let s = IdentSettings::from_json_overrides(
+            r#"{"grid": {"counts": [6, 5, 4]}, "protocol": {"max_du_per_step": 0.005}, "held_out_per_axis": 2}"#,
+        )
+        .unwrap();
+        let mut want = IdentSettings::default();
+        want.grid.counts = [6, 5, 4];
+        want.protocol.max_du_per_step = 0.005;
+        want.held_out_per_axis = 2;
+        assert_eq!(s, want);
+    }
+
+    #[test]
+    fn bad_settings_name_the_field() {
+        for (text, needle) in [
+            (r#"{"protocol": {"kp": 1}}"#, "kp"),
+            (r#"{"grdi": {}}"#, "grdi"),
+            (r#"{"protocol": {"h_s": -0.001}}"#, "protocol.h_s"),
+            (r#"{"protocol": {"approach_s": 5}}"#, "protocol.approach_s"),
+            (r#"{"grid": {"counts": [4, 0, 4]}}"#, "counts"),
+            (r#"{"grid": {"x_m": [0.1, 0.1]}}"#, "x_m"),
+            (r#"{"held_out_per_axis": 0}"#, "held_out_per_axis"),
+            (r#"{"protocol": {"h_s": "fast"}}"#, "invalid type"),
+            ("[1, 2]", "JSON object"),
+            ("{", "EOF"),
+        ] {
+            let err = IdentSettings::from_json_overrides(text)
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains(needle), "`{needle}` not in `{err}` for {text}");
         }
     }
 }

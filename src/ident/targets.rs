@@ -73,8 +73,11 @@ impl GridSpec {
                 });
             }
         }
-        let total: usize = self.counts.iter().product();
-        if self.counts.contains(&0) || total > 100_000 {
+        let total = self
+            .counts
+            .iter()
+            .try_fold(1usize, |acc, &c| acc.checked_mul(c));
+        if self.counts.contains(&0) || total.is_none_or(|t| t > 100_000) {
             return Err(TargetError::Invalid {
                 field: "counts",
                 reason: format!("{:?}: each ≥ 1 and at most 100000 points", self.counts),

@@ -1,5 +1,5 @@
-//! The `fesarm` binary end to end: simulate, inspect, import, and every bad input of the
-//! simulator issue giving a clear error that names the field (exit code 2, no panic).
+//! The `fesarm` binary end to end: simulate, inspect, import, identify and predict, and
+//! every bad input giving a clear error that names the field (exit code 2, no panic).
 
 use crate::common::*;
 use std::path::{Path, PathBuf};
@@ -323,4 +323,120 @@ fn first_difference(a: &str, b: &str) -> Option<(String, String)> {
         .zip(b.lines())
         .find(|(x, y)| x != y)
         .map(|(x, y)| (x.to_string(), y.to_string()))
+}
+
+#[test]
+fn identify_applies_a_settings_file_and_predict_reads_the_result() {
+    let d = scratch_dir("ident");
+    let out = d.join("ident.json");
+    let out_s = out.to_str().unwrap();
+    let settings = write(
+        &d,
+        "settings.json",
+        r#"{"grid": {"counts": [4, 3, 2]}, "held_out_per_axis": 2, "protocol": {"passive_s": 2.0}}"#,
+    );
+    let groups = "upper_pectoralis,rhomboids";
+    let run = |extra: &[&str]| {
+        let mut args = vec![
+            "identify",
+            "--groups",
+            groups,
+            "--settings",
+            &settings,
+            "--out",
+            out_s,
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        let o = fesarm(&args);
+        assert!(
+            o.status.success(),
+            "stderr: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let metrics: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        let stored: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+        (metrics, stored)
+    };
+
+    let (metrics, stored) = run(&[]);
+    let used = metrics["targets_used"].as_u64().unwrap();
+    let flagged = metrics["targets_flagged"].as_u64().unwrap();
+    assert_eq!(used + flagged, 24, "{metrics}");
+    let models = metrics["models"].as_object().unwrap();
+    let names: Vec<&str> = models.keys().map(String::as_str).collect();
+    assert_eq!(names, ["passive", "rhomboids", "upper_pectoralis"]);
+    for (name, m) in models {
+        for variant in ["semiparametric", "parametric", "gp"] {
+            let e = m[variant].as_f64().unwrap();
+            assert!(e.is_finite() && e >= 0.0, "{name} {variant}: {e}");
+        }
+    }
+    let s = &stored["settings"];
+    assert_eq!(s["grid"]["counts"], serde_json::json!([4, 3, 2]));
+    assert_eq!(s["protocol"]["passive_s"], 2.0);
+    // What the file does not name keeps Table 5.2's value.
+    assert_eq!(s["protocol"]["kp_n_per_m"], 2000.0);
+    assert_eq!(stored["data"]["held_out"].as_array().unwrap().len(), 8);
+
+    // `--targets` overrides the file's grid counts and nothing else.
+    let (_, stored) = run(&["--targets", "27"]);
+    assert_eq!(
+        stored["settings"]["grid"]["counts"],
+        serde_json::json!([3, 3, 3])
+    );
+    assert_eq!(stored["settings"]["protocol"]["passive_s"], 2.0);
+
+    let p = fesarm(&["predict", "--ident", out_s, "--q-rad", "0.5,0.6,0,1.2,1.0"]);
+    assert!(
+        p.status.success(),
+        "stderr: {}",
+        String::from_utf8_lossy(&p.stderr)
+    );
+    let text = String::from_utf8_lossy(&p.stdout);
+    for row in ["passive p(q)", "R rhomboids", "R upper_pectoralis"] {
+        assert!(text.contains(row), "`{row}` not in: {text}");
+    }
+}
+
+#[test]
+fn bad_identify_settings_and_ident_files_are_named_and_write_nothing() {
+    let d = scratch_dir("badident");
+    let out = d.join("ident.json");
+    let out_s = out.to_str().unwrap();
+    let cases: &[(&str, &[&str])] = &[
+        (
+            r#"{"protocol": {"kp": 1}}"#,
+            &["--settings", "unknown field `kp`"],
+        ),
+        (r#"{"protocol": {"h_s": 0}}"#, &["protocol.h_s"]),
+        (r#"{"grid": {"counts": [4, 0, 4]}}"#, &["counts"]),
+        (r#"{"held_out_per_axis": 0}"#, &["held_out_per_axis"]),
+        ("not json", &["--settings", "expected"]),
+    ];
+    for (i, (text, needles)) in cases.iter().enumerate() {
+        let s = write(&d, &format!("s{i}.json"), text);
+        let o = fesarm(&["identify", "--settings", &s, "--out", out_s]);
+        assert_clean_error(&o, needles);
+        assert!(!out.exists(), "case {i} left an output file");
+    }
+    let missing = d.join("missing.json");
+    let o = fesarm(&[
+        "identify",
+        "--settings",
+        missing.to_str().unwrap(),
+        "--out",
+        out_s,
+    ]);
+    assert_clean_error(&o, &["missing.json"]);
+    let o = fesarm(&["identify", "--targets", "0", "--out", out_s]);
+    assert_clean_error(&o, &["--targets 0"]);
+    let o = fesarm(&["identify", "--groups", "no_such_group", "--out", out_s]);
+    assert_clean_error(&o, &["no_such_group"]);
+    assert!(!out.exists());
+
+    let torn = write(&d, "torn.json", r#"{"schema": 1, "model_name": "#);
+    let o = fesarm(&["predict", "--ident", &torn, "--q-rad", "0,0,0,0,0"]);
+    assert_clean_error(&o, &["identified model file is invalid"]);
 }
