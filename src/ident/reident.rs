@@ -57,9 +57,10 @@ impl Default for ReidentSettings {
 }
 
 impl ReidentSettings {
+    /// Check every field, the full protocol's included, before any target runs.
     pub fn validate(&self) -> Result<(), IdentError> {
         let bad =
-            |field: &str, why: &str| Err(IdentError::Corrupt(format!("reident.{field}: {why}")));
+            |field: &str, why: &str| Err(IdentError::Settings(format!("reident.{field}: {why}")));
         if self.reduced_targets == 0 {
             return bad("reduced_targets", "must be ≥ 1");
         }
@@ -75,7 +76,7 @@ impl ReidentSettings {
         if !(self.prior_drift.is_finite() && self.prior_drift >= 0.0) {
             return bad("prior_drift", "must be finite and ≥ 0");
         }
-        Ok(())
+        self.full.validate()
     }
 }
 
@@ -299,5 +300,29 @@ pub fn reidentify_cancellable(
                 full_patient_time_s: full_time,
             })
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn validate_names_bad_fields_of_the_reduced_and_the_full_protocol() {
+        assert!(ReidentSettings::default().validate().is_ok());
+        let mut s = ReidentSettings {
+            reduced_targets: 0,
+            ..ReidentSettings::default()
+        };
+        let e = s.validate().unwrap_err().to_string();
+        assert!(e.contains("reident.reduced_targets"), "{e}");
+        s.reduced_targets = 16;
+        s.full.protocol.h_s = 0.0;
+        let e = s.validate().unwrap_err().to_string();
+        assert!(e.contains("protocol.h_s"), "{e}");
+        s.full.protocol.h_s = 0.001;
+        s.full.held_out_per_axis = 0;
+        let e = s.validate().unwrap_err().to_string();
+        assert!(e.contains("held_out_per_axis"), "{e}");
     }
 }
