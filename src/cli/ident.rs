@@ -115,6 +115,14 @@ pub fn predict(ident: &Path, q_rad: &[f64]) -> Result<(), CliError> {
     if let Some(i) = q.iter().position(|v| !v.is_finite()) {
         return Err(CliError::Usage(format!("--q-rad[{i}] is not finite")));
     }
+    // An angle beyond a whole turn is a typo (degrees, say); far enough out the GP's
+    // squared distances overflow and every prediction is NaN.
+    if let Some(i) = q.iter().position(|v| v.abs() > std::f64::consts::TAU) {
+        return Err(CliError::Usage(format!(
+            "--q-rad[{i}] = {} is outside [−2π, 2π] rad",
+            q[i]
+        )));
+    }
     let id = Identified::from_json(&io::read_text(ident)?)?;
     let (passive, muscles) = id.torque_models()?;
     println!(

@@ -398,6 +398,35 @@ fn identify_applies_a_settings_file_and_predict_reads_the_result() {
     for row in ["passive p(q)", "R rhomboids", "R upper_pectoralis"] {
         assert!(text.contains(row), "`{row}` not in: {text}");
     }
+    // Degrees for radians, or a number so large the GP's distances overflow to NaN.
+    for q in ["0,90,0,0,0", "1e308,0,0,0,0"] {
+        let p = fesarm(&["predict", "--ident", out_s, "--q-rad", q]);
+        assert_clean_error(&p, &["--q-rad[", "outside [−2π, 2π]"]);
+    }
+}
+
+/// Output into a pipe whose reader has gone (`fesarm inspect | head -1`) ends the command
+/// without a panic.
+#[cfg(unix)]
+#[test]
+fn output_into_a_closed_pipe_does_not_panic() {
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let out = Command::new(env!("CARGO_BIN_EXE_fesarm"))
+        .arg("inspect")
+        .stdout(writer)
+        .stderr(std::process::Stdio::piped())
+        .output()
+        .expect("run fesarm");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!err.contains("panicked"), "{err}");
+    use std::os::unix::process::ExitStatusExt;
+    assert_eq!(
+        out.status.signal(),
+        Some(libc::SIGPIPE),
+        "status {:?}",
+        out.status
+    );
 }
 
 #[test]
