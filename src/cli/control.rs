@@ -85,6 +85,7 @@ pub fn run(cmd: ControlCommand) -> Result<(), CliError> {
             out,
             json,
         } => {
+            io::check_writable(&out)?;
             let (plant, id) = load(&model, &ident)?;
             let knowledge = ArmKnowledge::new(&id, &plant)?;
             let [cx, cy, cz] = counts[..] else {

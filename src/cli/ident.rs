@@ -44,6 +44,7 @@ pub fn identify(
         }
         settings.grid.counts = GridSpec::with_total(targets).counts;
     }
+    io::check_writable(out)?;
     let plant = super::load_plant(model_spec)?;
     let groups = identify::stim_groups(plant.model(), groups)?;
     let bar = progress_bar("PI protocol", "targets", json);

@@ -37,23 +37,47 @@ pub fn read_text(path: &Path) -> Result<String, CliError> {
     })
 }
 
-/// Write `bytes` to a temporary file beside `path`, then rename it into place, so that a
-/// failed run never leaves a half-written output.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CliError> {
-    let io = |source| CliError::Io {
+fn io_error(path: &Path) -> impl Fn(std::io::Error) -> CliError + '_ {
+    move |source| CliError::Io {
         path: path.display().to_string(),
         source,
-    };
+    }
+}
+
+/// The temporary file beside `path` that [`write_atomic`] renames into place.
+fn temporary_beside(path: &Path) -> std::path::PathBuf {
     let name = path
         .file_name()
         .map(|n| n.to_string_lossy().to_string())
         .unwrap_or_default();
-    let tmp = path.with_file_name(format!(".{name}.tmp-{}", std::process::id()));
-    std::fs::write(&tmp, bytes).map_err(io)?;
+    path.with_file_name(format!(".{name}.tmp-{}", std::process::id()))
+}
+
+/// Write `bytes` to a temporary file beside `path`, then rename it into place, so that a
+/// failed run never leaves a half-written output.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CliError> {
+    let io = io_error(path);
+    let tmp = temporary_beside(path);
+    std::fs::write(&tmp, bytes).map_err(&io)?;
     std::fs::rename(&tmp, path).map_err(|e| {
         let _ = std::fs::remove_file(&tmp);
         io(e)
     })
+}
+
+/// Fail now if [`write_atomic`] could not write `path` later: a mistyped `--out` should
+/// cost nothing, not a whole protocol run. Creates and removes the temporary file.
+pub fn check_writable(path: &Path) -> Result<(), CliError> {
+    let io = io_error(path);
+    if path.is_dir() {
+        return Err(io(std::io::Error::new(
+            std::io::ErrorKind::IsADirectory,
+            "is a directory",
+        )));
+    }
+    let tmp = temporary_beside(path);
+    std::fs::write(&tmp, b"").map_err(&io)?;
+    std::fs::remove_file(&tmp).map_err(io)
 }
 
 fn is_mat(bytes: &[u8]) -> bool {

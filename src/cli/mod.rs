@@ -208,6 +208,7 @@ fn simulate(
     scenario_path: &std::path::Path,
     out: &std::path::Path,
 ) -> Result<(), CliError> {
+    io::check_writable(out)?;
     let plant = load_plant(model)?;
     let scenario = Scenario::from_json(&io::read_text(scenario_path)?)?;
     let file_state = match &scenario.initial_state {

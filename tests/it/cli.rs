@@ -464,6 +464,24 @@ fn bad_identify_settings_and_ident_files_are_named_and_write_nothing() {
     let o = fesarm(&["identify", "--groups", "no_such_group", "--out", out_s]);
     assert_clean_error(&o, &["no_such_group"]);
     assert!(!out.exists());
+    // The output location is checked before the model is even loaded, so a mistyped
+    // `--out` costs no protocol run (it would otherwise fail only when writing).
+    let nowhere = d.join("no_such_dir").join("ident.json");
+    let o = fesarm(&[
+        "identify",
+        "--groups",
+        "no_such_group",
+        "--out",
+        nowhere.to_str().unwrap(),
+    ]);
+    assert_clean_error(&o, &["no_such_dir"]);
+    let o = fesarm(&["identify", "--out", d.to_str().unwrap()]);
+    assert_clean_error(&o, &["is a directory"]);
+    assert_eq!(
+        std::fs::read_dir(&d).unwrap().count(),
+        cases.len(),
+        "only the settings files may be here: no output, no temporary file"
+    );
 
     let torn = write(&d, "torn.json", r#"{"schema": 1, "model_name": "#);
     let o = fesarm(&["predict", "--ident", &torn, "--q-rad", "0,0,0,0,0"]);
