@@ -236,18 +236,8 @@ fn hold_phase(
             err * 1e3,
             speed * 1e3
         ));
-    } else if let Some(i) = (0..n).find(|&i| {
-        let [lo, hi] = plant.model().dofs[i].range_rad;
-        q[i] < lo - s.range_margin_rad || q[i] > hi + s.range_margin_rad
-    }) {
-        let d = &plant.model().dofs[i];
-        flag = Some(format!(
-            "{} ({:.1}°) left its range [{:.1}°, {:.1}°]",
-            d.name,
-            q[i].to_degrees(),
-            d.range_rad[0].to_degrees(),
-            d.range_rad[1].to_degrees()
-        ));
+    } else if let Some(why) = plant.dof_outside_range(&q, s.range_margin_rad) {
+        flag = Some(why);
     }
     Ok(Hold {
         force_n: force_sum.map(|v| v / w),

@@ -208,6 +208,12 @@ pub fn emg_influence(
     Ok(a.voluntary_share)
 }
 
+/// A DoF this far past its range is a posture no joint allows (2 s pushes of 200 to
+/// 2000 N on the default arm left its pronation at −64 rad and its elbow at 15 rad): the
+/// simulation means nothing there, so the session faults, stimulation off, rather than
+/// go on controlling it.
+const STATE_RANGE_MARGIN_RAD: f64 = std::f64::consts::FRAC_PI_2;
+
 /// Length of the hold that checks a candidate goal (s), and the largest settled error
 /// (the mean over its last second) accepted (m).
 pub const GOAL_CHECK_S: f64 = 5.0;
@@ -850,6 +856,13 @@ impl<'a> Engine<'a> {
         if let Some(i) = self.stepper.x.iter().position(|v| !v.is_finite()) {
             let name = self.plant.state_name(i);
             return Err(self.set_fault(format!("the state `{name}` became non-finite")));
+        }
+        let n = self.plant.ndof();
+        if let Some(why) = self
+            .plant
+            .dof_outside_range(&self.stepper.x[..n], STATE_RANGE_MARGIN_RAD)
+        {
+            return Err(self.set_fault(format!("the arm left the model: {why}")));
         }
         self.state.steps += 1;
         self.state.t_s = self.state.steps as f64 * h;

@@ -441,6 +441,20 @@ impl Plant {
     pub fn elbow_dof(&self) -> usize {
         self.elbow_dof
     }
+    /// The first DoF of joint angles `q` further than `margin_rad` outside its range,
+    /// as a message naming it, or `None` if every DoF is within.
+    pub fn dof_outside_range(&self, q: &[f64], margin_rad: f64) -> Option<String> {
+        let (d, v) = self.model().dofs.iter().zip(q).find(|(d, v)| {
+            **v < d.range_rad[0] - margin_rad || **v > d.range_rad[1] + margin_rad
+        })?;
+        Some(format!(
+            "{} ({:.1}°) left its range [{:.1}°, {:.1}°]",
+            d.name,
+            v.to_degrees(),
+            d.range_rad[0].to_degrees(),
+            d.range_rad[1].to_degrees()
+        ))
+    }
     pub fn pronation_dof(&self) -> usize {
         self.pronation_dof
     }

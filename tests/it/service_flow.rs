@@ -528,7 +528,8 @@ async fn clinic_flow_streaming_lineage_cross_clinic_stall_fault_and_bad_input() 
         assert_eq!(s, 405, "{v}");
     }
 
-    // A simulator fault (a non-finite state) faults that session only.
+    // A simulator fault (here an absurd push that throws the arm past its joint ranges,
+    // a posture the model has no meaning for) faults that session only.
     let third = a
         .ok(
             &format!("/v1/patients/{pid}/sessions"),
@@ -548,7 +549,7 @@ async fn clinic_flow_streaming_lineage_cross_clinic_stall_fault_and_bad_input() 
         v["error"]["message"]
             .as_str()
             .unwrap()
-            .contains("non-finite"),
+            .contains("the arm left the model"),
         "{v}"
     );
     let f = a.get(&format!("/v1/sessions/{sid3}")).await.1;
