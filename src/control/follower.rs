@@ -346,6 +346,9 @@ pub fn random_starts(
     seed: u64,
     path: &PathOptions,
 ) -> Result<Vec<usize>, ControlError> {
+    if !(min_distance_m.is_finite() && min_distance_m >= 0.0) {
+        return Err(invalid("min_distance_m", "must be finite and ≥ 0"));
+    }
     let (feasible, set) = map.feasible_set()?;
     let pool: Vec<usize> = feasible
         .iter()

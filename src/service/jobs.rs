@@ -716,11 +716,10 @@ impl Service {
             ));
         }
         let min_d = req.min_distance_m.unwrap_or(0.0);
-        if !(min_d.is_finite() && min_d >= 0.0) {
-            return Err(ApiError::invalid(
-                "min_distance_m",
-                "must be finite and ≥ 0",
-            ));
+        // Positions are within ±2 m and an arm's reach is well under 1 m, so a start 2 m
+        // from the target cannot exist; refuse it before the feasibility map is built.
+        if !(0.0..=2.0).contains(&min_d) {
+            return Err(ApiError::invalid("min_distance_m", "must be in [0, 2] m"));
         }
         let h = self.live_session(caller, session_id).await?;
         let version = h

@@ -698,6 +698,14 @@ async fn cancelled_job_stops_and_a_reaching_run_reports_its_result() {
         ..Default::default()
     };
     let goal = grid.points(offset).unwrap()[(10 + 8) * 12 + 8];
+    let (s, v) = rest
+        .post(
+            &format!("/v1/sessions/{sid}/reaching-runs"),
+            json!({"to_m": goal, "min_distance_m": 1e308}),
+        )
+        .await;
+    assert_eq!(s, 400, "{v}");
+    assert_eq!(v["error"]["field"], "min_distance_m", "{v}");
     let t_reach = std::time::Instant::now();
     let run = rest
         .ok(
