@@ -19,6 +19,15 @@ fn scratch_dir(name: &str) -> PathBuf {
     d
 }
 
+/// The command succeeded; its stderr otherwise.
+fn assert_success(out: &Output) {
+    assert!(
+        out.status.success(),
+        "stderr: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
 /// Fails with a clean error (exit 2) whose message contains every `needle`.
 fn assert_clean_error(out: &Output, needles: &[&str]) {
     let err = String::from_utf8_lossy(&out.stderr);
@@ -59,11 +68,7 @@ fn simulate_das3_writes_the_documented_csv() {
         "--out",
         csv.to_str().unwrap(),
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_success(&out);
     let text = std::fs::read_to_string(&csv).unwrap();
     let mut lines = text.lines();
     let header = lines.next().unwrap();
@@ -105,11 +110,7 @@ fn inspect_das3_json_has_every_output() {
         "equilibrium",
         "--json",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_success(&out);
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     for key in [
         "joint_moments_nm",
@@ -147,11 +148,7 @@ fn import_das3_round_trips_through_json() {
         "-o",
         json.to_str().unwrap(),
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_success(&out);
     let text = std::fs::read_to_string(&json).unwrap();
     let model = fesarm::model::Model::from_json(&text).unwrap();
     let direct = das3_model(&das3);
@@ -178,11 +175,7 @@ fn import_das3_round_trips_through_json() {
         state.to_str().unwrap(),
         "--json",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_success(&out);
 }
 
 #[test]
@@ -349,11 +342,7 @@ fn identify_applies_a_settings_file_and_predict_reads_the_result() {
         ];
         args.extend_from_slice(extra);
         let o = fesarm(&args);
-        assert!(
-            o.status.success(),
-            "stderr: {}",
-            String::from_utf8_lossy(&o.stderr)
-        );
+        assert_success(&o);
         let metrics: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
         let stored: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
@@ -389,11 +378,7 @@ fn identify_applies_a_settings_file_and_predict_reads_the_result() {
     assert_eq!(stored["settings"]["protocol"]["passive_s"], 2.0);
 
     let p = fesarm(&["predict", "--ident", out_s, "--q-rad", "0.5,0.6,0,1.2,1.0"]);
-    assert!(
-        p.status.success(),
-        "stderr: {}",
-        String::from_utf8_lossy(&p.stderr)
-    );
+    assert_success(&p);
     let text = String::from_utf8_lossy(&p.stdout);
     for row in ["passive p(q)", "R rhomboids", "R upper_pectoralis"] {
         assert!(text.contains(row), "`{row}` not in: {text}");
