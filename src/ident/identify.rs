@@ -155,10 +155,9 @@ fn to_sample(plant: &Plant, r: &TargetRecord) -> Sample {
         .enumerate()
         .map(|(g, h)| {
             r.usable_for(g).then(|| {
-                (
-                    h.config_rad,
-                    hand_force_torques(plant, &h.q_rad, &h.force_n),
-                )
+                let hand = hand_force_torques(plant, &h.q_rad, &h.force_n);
+                let held = h.posture_moments_nm;
+                (h.config_rad, [0, 1, 2, 3].map(|k| hand[k] + held[k]))
             })
         })
         .collect();

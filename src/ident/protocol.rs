@@ -17,9 +17,11 @@
 
 use super::config::{ConfigAngles, config_angles};
 use crate::sim::kinematics::distance_m;
-use crate::sim::{Loads, Plant, SimError, Stepper};
+use crate::sim::{JointSpring, Loads, Plant, SimError, Stepper};
+use nalgebra::{DMatrix, DVector};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use std::f64::consts::{PI, TAU};
 use std::sync::atomic::{AtomicBool, Ordering};
 
 /// Settings of Table 5.2, plus the checks that flag a failed hold.
@@ -46,7 +48,50 @@ pub struct ProtocolSettings {
     pub max_du_per_step: f64,
     /// Time over which phase 1 moves the goal from the relaxed wrist to the target.
     pub approach_s: f64,
+    /// Hold the posture, not only the wrist, in phase 2 ([`PostureHold`]). Off in
+    /// Table 5.2, and in files written before it existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub posture_hold: Option<PostureHold>,
 }
+
+/// A joint-space spring–damper that holds the plane of elevation, elevation, axial
+/// rotation and elbow flexion at phase 1's final values during phase 2, with the
+/// thesis's wrist PI still on. Its moments M are conjugate to those angles, so
+/// τ_j = Jᵀ F_j + M.
+///
+/// Not in the thesis. The wrist force fixes three of the four angles that move the
+/// wrist; the swivel of the elbow about the shoulder–wrist axis is free, and at
+/// Kp = 2000 N/m a fully stimulated group moves the wrist 4–16 cm, so τ_j of Table 5.2
+/// is measured up to 60–90° away from q₀ and R_j = τ₀ − τ_j mixes two postures. Held
+/// like this (a robot or exoskeleton that holds the arm's posture), τ_j is measured at
+/// q₀. The spring enters the step's linearisation ([`Stepper::step_with_spring`]): the
+/// same moments applied as loads held over a 1 ms step diverge on some DAS3 holds at
+/// 2000 N·m/rad.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PostureHold {
+    pub kp_nm_per_rad: f64,
+    pub kd_nm_s_per_rad: f64,
+    /// A held hold in which any DoF but pronation (which the hold leaves free) moves
+    /// faster than this over the window is flagged: a static τ_j needs a still arm. On
+    /// DAS3 the held humerus can leave the shoulder girdle to turn against the GH joint,
+    /// and some stimulated holds then run away.
+    pub settle_joint_speed_rad_s: f64,
+}
+
+impl Default for PostureHold {
+    fn default() -> Self {
+        PostureHold {
+            kp_nm_per_rad: 2000.0,
+            kd_nm_s_per_rad: 40.0,
+            settle_joint_speed_rad_s: 2.0,
+        }
+    }
+}
+
+/// Smallest elevation at which a posture hold is defined: the plane of elevation and
+/// the axial rotation turn about the same axis at 0°.
+const POSTURE_HOLD_MIN_ELEVATION_RAD: f64 = 0.1745;
 
 impl Default for ProtocolSettings {
     fn default() -> Self {
@@ -62,6 +107,7 @@ impl Default for ProtocolSettings {
             range_margin_rad: 10f64.to_radians(),
             max_du_per_step: 0.1,
             approach_s: 1.0,
+            posture_hold: None,
         }
     }
 }
@@ -106,6 +152,26 @@ impl ProtocolSettings {
                 "must be in [0, passive_s)",
             ));
         }
+        if let Some(p) = &self.posture_hold {
+            for (name, v) in [
+                ("kp_nm_per_rad", p.kp_nm_per_rad),
+                ("kd_nm_s_per_rad", p.kd_nm_s_per_rad),
+                ("settle_joint_speed_rad_s", p.settle_joint_speed_rad_s),
+            ] {
+                if !(v.is_finite() && (0.0..=1e6).contains(&v)) {
+                    return Err(crate::sim::input_error(
+                        format!("protocol.posture_hold.{name}"),
+                        format!("must be in [0, 1e6], got {v}"),
+                    ));
+                }
+            }
+            if p.settle_joint_speed_rad_s <= 0.0 {
+                return Err(crate::sim::input_error(
+                    "protocol.posture_hold.settle_joint_speed_rad_s",
+                    "must be > 0",
+                ));
+            }
+        }
         if !(self.average_fraction > 0.0 && self.average_fraction <= 1.0) {
             return Err(crate::sim::input_error(
                 "protocol.average_fraction",
@@ -125,6 +191,10 @@ pub struct Hold {
     pub q_rad: Vec<f64>,
     pub wrist_error_m: f64,
     pub wrist_speed_mps: f64,
+    /// Mean moments of the [`PostureHold`] over the window, conjugate to the first four
+    /// configuration angles (N·m); zero without one.
+    #[serde(default)]
+    pub posture_moments_nm: [f64; 4],
     /// Why the hold cannot be used, if it cannot.
     pub flag: Option<String>,
 }
@@ -177,8 +247,22 @@ fn hold_phase(
     duration_s: f64,
     approach_s: f64,
     check_error: bool,
+    posture: Option<&PostureHold>,
 ) -> Result<Hold, SimError> {
     let n = plant.ndof();
+    let c0 = config_angles(plant, &stepper.x[..n]);
+    if posture.is_some() && c0[1] < POSTURE_HOLD_MIN_ELEVATION_RAD {
+        return Ok(failed_hold(
+            plant,
+            format!(
+                "the posture hold needs an elevation of at least {:.0}°, the relaxed hold has {:.1}°",
+                POSTURE_HOLD_MIN_ELEVATION_RAD.to_degrees(),
+                c0[1].to_degrees()
+            ),
+        ));
+    }
+    let mut moment_sum = [0.0; 4];
+    let mut joint_speed_rad_s = 0.0f64;
     let start = plant.wrist_position(&stepper.x[..n]);
     let steps = (duration_s / s.h_s).round().max(1.0) as usize;
     let window = ((steps as f64 * s.average_fraction).round() as usize).clamp(1, steps);
@@ -208,7 +292,11 @@ fn hold_phase(
                 *target
             };
         }
-        stepper.step(plant, &u_now, &loads)?;
+        let held = posture.map(|p| posture_spring(plant, p, &c0, &stepper.x[..2 * n]));
+        match &held {
+            Some((spring, _)) => stepper.step_with_spring(plant, &u_now, &loads, spring)?,
+            None => stepper.step(plant, &u_now, &loads)?,
+        }
         if k == steps - window {
             wrist_start = wrist;
         }
@@ -216,6 +304,16 @@ fn hold_phase(
             let c = config_angles(plant, &stepper.x[..n]);
             for i in 0..3 {
                 force_sum[i] += f[i];
+            }
+            if let Some((_, m)) = &held {
+                for i in 0..4 {
+                    moment_sum[i] += m[i];
+                }
+                let qd = &stepper.x[n..2 * n];
+                let pronation = plant.pronation_dof();
+                joint_speed_rad_s = (0..n)
+                    .filter(|d| *d != pronation)
+                    .fold(joint_speed_rad_s, |m, d| m.max(qd[d].abs()));
             }
             for i in 0..5 {
                 config_sum[i] += c[i];
@@ -238,6 +336,12 @@ fn hold_phase(
         ));
     } else if let Some(why) = plant.dof_outside_range(&q, s.range_margin_rad) {
         flag = Some(why);
+    } else if let Some(p) = posture.filter(|p| joint_speed_rad_s > p.settle_joint_speed_rad_s) {
+        flag = Some(format!(
+            "the posture hold did not settle (a DoF moves at {:.1}°/s, above {:.1}°/s)",
+            joint_speed_rad_s.to_degrees(),
+            p.settle_joint_speed_rad_s.to_degrees()
+        ));
     }
     Ok(Hold {
         force_n: force_sum.map(|v| v / w),
@@ -245,8 +349,48 @@ fn hold_phase(
         q_rad: q,
         wrist_error_m: err,
         wrist_speed_mps: speed,
+        posture_moments_nm: moment_sum.map(|v| v / w),
         flag,
     })
+}
+
+/// The [`PostureHold`] at state x = (q, q̇): M = Kp·(c₀ − c) − Kd·ċ over the first four
+/// configuration angles c(q), and its generalised force Q = J_cᵀ M with ∂Q/∂q ≈ −Kp J_cᵀJ_c
+/// and ∂Q/∂q̇ = −Kd J_cᵀJ_c (J_c = ∂c/∂q by forward differences; the angles are not the
+/// DoFs of DAS3). Returns the spring and M.
+fn posture_spring(
+    plant: &Plant,
+    hold: &PostureHold,
+    c0: &ConfigAngles,
+    x: &[f64],
+) -> (JointSpring, [f64; 4]) {
+    const EPS_RAD: f64 = 1e-7;
+    let n = plant.ndof();
+    let (q, qd) = x.split_at(n);
+    let wrap = |a: f64| (a + PI).rem_euclid(TAU) - PI;
+    let c = config_angles(plant, q);
+    let mut jc = DMatrix::zeros(4, n);
+    let mut qe = q.to_vec();
+    for d in 0..n {
+        qe[d] += EPS_RAD;
+        let ce = config_angles(plant, &qe);
+        qe[d] = q[d];
+        for k in 0..4 {
+            jc[(k, d)] = wrap(ce[k] - c[k]) / EPS_RAD;
+        }
+    }
+    let cdot = &jc * DVector::from_column_slice(qd);
+    let m: [f64; 4] = std::array::from_fn(|k| {
+        hold.kp_nm_per_rad * wrap(c0[k] - c[k]) - hold.kd_nm_s_per_rad * cdot[k]
+    });
+    let force = jc.transpose() * DVector::from_column_slice(&m);
+    let jtj = jc.transpose() * &jc;
+    let spring = JointSpring {
+        force_nm: force.as_slice().to_vec(),
+        stiffness: &jtj * hold.kp_nm_per_rad,
+        damping: jtj * hold.kd_nm_s_per_rad,
+    };
+    (spring, m)
 }
 
 fn failed_hold(plant: &Plant, why: String) -> Hold {
@@ -256,6 +400,7 @@ fn failed_hold(plant: &Plant, why: String) -> Hold {
         q_rad: vec![0.0; plant.ndof()],
         wrist_error_m: f64::INFINITY,
         wrist_speed_mps: f64::INFINITY,
+        posture_moments_nm: [0.0; 4],
         flag: Some(why),
     }
 }
@@ -283,6 +428,7 @@ pub fn run_target(
             s.passive_s,
             s.approach_s,
             true,
+            None,
         )?;
         Ok((hold, stepper))
     });
@@ -321,6 +467,7 @@ pub fn run_target(
                 s.active_s,
                 0.0,
                 false,
+                s.posture_hold.as_ref(),
             )
             .unwrap_or_else(|e| failed_hold(plant, format!("the stimulated hold failed: {e}")))
         })

@@ -29,7 +29,7 @@ pub mod strength;
 use crate::model::{Model, ModelError};
 pub use dynamics::Jacobians;
 pub use muscle::CompiledPolynomial;
-pub use stepper::Stepper;
+pub use stepper::{JointSpring, Stepper};
 
 #[derive(Debug, thiserror::Error, Clone, PartialEq)]
 pub enum SimError {

@@ -13,7 +13,35 @@
 use super::kernels::{add_couplings, all_finite, axpy};
 use super::{Jacobians, Loads, Plant, SimError, input_error};
 use crate::model::MAX_DOFS;
-use nalgebra::DVector;
+use nalgebra::{DMatrix, DVector};
+
+/// A generalised force Q(q, q̇) on the DoFs, linearised at the step's start:
+/// Q ≈ `force_nm` − `stiffness`·Δq − `damping`·Δq̇ (N·m, N·m/rad, N·m·s/rad; n×n).
+#[derive(Debug, Clone)]
+pub struct JointSpring {
+    pub force_nm: Vec<f64>,
+    pub stiffness: DMatrix<f64>,
+    pub damping: DMatrix<f64>,
+}
+
+impl JointSpring {
+    fn validate(&self, n: usize) -> Result<(), SimError> {
+        let square = |m: &DMatrix<f64>| m.nrows() == n && m.ncols() == n;
+        if self.force_nm.len() != n || !square(&self.stiffness) || !square(&self.damping) {
+            return Err(input_error(
+                "spring",
+                format!("needs {n} forces and {n}×{n} stiffness and damping"),
+            ));
+        }
+        let finite = all_finite(&self.force_nm)
+            && all_finite(self.stiffness.as_slice())
+            && all_finite(self.damping.as_slice());
+        if !finite {
+            return Err(input_error("spring", "values must be finite"));
+        }
+        Ok(())
+    }
+}
 
 /// Integrator state carried between steps: x, ẋ and the previous excitation.
 #[derive(Debug, Clone)]
@@ -76,6 +104,30 @@ impl Stepper {
 
     /// Advance one step with excitation u (held over the step) and loads.
     pub fn step(&mut self, plant: &Plant, u: &[f64], loads: &Loads) -> Result<(), SimError> {
+        self.step_impl(plant, u, loads, None)
+    }
+
+    /// [`Stepper::step`] with a generalised spring–damper on top of `loads`, taken into
+    /// the step's linearisation so that a stiff one stays stable at h = 1 ms, where the
+    /// same force applied as a load held over the step diverges.
+    pub fn step_with_spring(
+        &mut self,
+        plant: &Plant,
+        u: &[f64],
+        loads: &Loads,
+        spring: &JointSpring,
+    ) -> Result<(), SimError> {
+        spring.validate(plant.ndof())?;
+        self.step_impl(plant, u, loads, Some(spring))
+    }
+
+    fn step_impl(
+        &mut self,
+        plant: &Plant,
+        u: &[f64],
+        loads: &Loads,
+        spring: Option<&JointSpring>,
+    ) -> Result<(), SimError> {
         let (n, m) = (plant.ndof(), plant.nmus());
         if u.len() != m {
             return Err(input_error(
@@ -91,6 +143,14 @@ impl Stepper {
         let h = self.h_s;
         let (is, ia) = (2 * n, 2 * n + m);
         plant.linearize(&self.x, &self.xdot, &self.u_prev, loads, &mut self.jac);
+        if let Some(sp) = spring {
+            // f₂ is "applied minus inertial": Q adds to it, and ∂Q/∂q = −K, ∂Q/∂q̇ = −D.
+            for i in 0..n {
+                self.jac.f[n + i] += sp.force_nm[i];
+            }
+            self.jac.f2_q -= &sp.stiffness;
+            self.jac.f2_qd -= &sp.damping;
+        }
         let j = &self.jac;
         // A plant built for another model may have changed the element count.
         for v in [
@@ -354,5 +414,60 @@ mod default_arm_tests {
                 .map(|(p, q)| (p - q).abs())
                 .fold(0.0, f64::max);
         assert!(diff < 1e-9, "{diff}");
+    }
+
+    /// A spring far stiffer than an explicit 1 ms step survives (K·h²/I ≫ 4 for the
+    /// forearm) holds the arm against a hand force, because it enters the linearisation;
+    /// a zero spring is the plain step, and a misshapen one is an input error.
+    #[test]
+    fn a_stiff_joint_spring_holds_the_arm_and_a_zero_one_changes_nothing() {
+        use crate::sim::JointSpring;
+        use nalgebra::DMatrix;
+        let plant = Plant::new(default_model()).expect("default arm compiles");
+        let n = plant.ndof();
+        let x0 = plant.passive_equilibrium(None).expect("equilibrium").x;
+        let q0 = x0[..n].to_vec();
+        let loads = Loads {
+            hand_force_n: [0.0, 20.0, 10.0],
+            ..Loads::default()
+        };
+        let u = vec![0.0; plant.nmus()];
+        let k_nm_per_rad = 1e5;
+        let mut held = Stepper::new(&plant, x0.clone(), 0.001).expect("stepper");
+        for _ in 0..300 {
+            let spring = JointSpring {
+                force_nm: (0..n).map(|i| k_nm_per_rad * (q0[i] - held.x[i])).collect(),
+                stiffness: DMatrix::identity(n, n) * k_nm_per_rad,
+                damping: DMatrix::identity(n, n) * 10.0,
+            };
+            held.step_with_spring(&plant, &u, &loads, &spring)
+                .expect("held step");
+        }
+        let moved = (0..n)
+            .map(|i| (held.x[i] - q0[i]).abs())
+            .fold(0.0, f64::max);
+        assert!(moved < 1e-3, "{moved}");
+
+        let zero = JointSpring {
+            force_nm: vec![0.0; n],
+            stiffness: DMatrix::zeros(n, n),
+            damping: DMatrix::zeros(n, n),
+        };
+        let mut a = Stepper::new(&plant, x0.clone(), 0.001).expect("stepper");
+        let mut b = Stepper::new(&plant, x0.clone(), 0.001).expect("stepper");
+        for _ in 0..20 {
+            a.step(&plant, &u, &loads).expect("step");
+            b.step_with_spring(&plant, &u, &loads, &zero).expect("step");
+        }
+        assert_eq!(a.x, b.x);
+
+        let misshapen = JointSpring {
+            force_nm: vec![0.0; n + 1],
+            ..zero
+        };
+        let err = b
+            .step_with_spring(&plant, &u, &loads, &misshapen)
+            .expect_err("wrong size");
+        assert!(err.to_string().contains("spring"), "{err}");
     }
 }

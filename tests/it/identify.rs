@@ -4,6 +4,7 @@
 
 use fesarm::ident::gp::FitOptions;
 use fesarm::ident::identify::{self, IdentError, IdentSettings, Identified};
+use fesarm::ident::protocol::PostureHold;
 use fesarm::ident::targets::GridSpec;
 use fesarm::model::default_arm::default_model;
 use fesarm::sim::Plant;
@@ -142,4 +143,75 @@ fn corrupt_and_foreign_ident_files_are_rejected() {
     let mut broken = id.clone();
     broken.passive.inputs_rad.pop();
     assert!(Identified::from_json(&broken.to_json()).is_err());
+}
+
+/// Largest move of the first four configuration angles from the relaxed hold to each
+/// stimulated hold, over the usable targets (rad).
+fn largest_stimulated_move_rad(settings: &IdentSettings) -> f64 {
+    let plant = Plant::new(default_model()).unwrap();
+    let groups = identify::stim_groups(plant.model(), &["deltoids".into()]).unwrap();
+    let data = identify::collect(&plant, settings, &groups, &|_, _| {}).unwrap();
+    let mut largest = 0.0f64;
+    for s in data.training.iter().filter(|s| s.flag.is_none()) {
+        let (config, _) = s.groups_hold[0].expect("a usable stimulated hold");
+        for k in 0..4 {
+            largest = largest.max((config[k] - s.config_rad[k]).abs());
+        }
+    }
+    largest
+}
+
+#[test]
+fn posture_hold_keeps_the_stimulated_arm_where_the_wrist_hold_lets_it_turn() {
+    let mut settings = small_settings();
+    settings.grid.counts = [2, 2, 1];
+    let free = largest_stimulated_move_rad(&settings);
+    settings.protocol.posture_hold = Some(PostureHold::default());
+    let held = largest_stimulated_move_rad(&settings);
+    println!(
+        "deltoids at full excitation: the configuration moves up to {:.1}° with the wrist held, {:.2}° with the posture held",
+        free.to_degrees(),
+        held.to_degrees()
+    );
+    assert!(free > 10f64.to_radians(), "{free}");
+    // What remains is the stimulated moment over the hold's stiffness (≈ 40 N·m / 2000 N·m/rad).
+    assert!(held < 2f64.to_radians(), "{held}");
+}
+
+#[test]
+fn bad_posture_hold_settings_name_the_field() {
+    let bad = [
+        (
+            r#"{"protocol": {"posture_hold": {"kp_nm_per_rad": -1, "kd_nm_s_per_rad": 40, "settle_joint_speed_rad_s": 2}}}"#,
+            "posture_hold.kp_nm_per_rad",
+        ),
+        (
+            r#"{"protocol": {"posture_hold": {"kp_nm_per_rad": 2000, "kd_nm_s_per_rad": 1e300, "settle_joint_speed_rad_s": 2}}}"#,
+            "posture_hold.kd_nm_s_per_rad",
+        ),
+        (
+            r#"{"protocol": {"posture_hold": {"kp_nm_per_rad": 2000, "kd_nm_s_per_rad": 40, "settle_joint_speed_rad_s": 0}}}"#,
+            "posture_hold.settle_joint_speed_rad_s",
+        ),
+        (
+            r#"{"protocol": {"posture_hold": {"kp": 2000}}}"#,
+            "unknown field `kp`",
+        ),
+    ];
+    for (text, field) in bad {
+        let err = IdentSettings::from_json_overrides(text)
+            .and_then(|s| s.validate().map(|_| s))
+            .expect_err(text);
+        assert!(err.to_string().contains(field), "{text}: {err}");
+    }
+    let ok = IdentSettings::from_json_overrides(
+        r#"{"protocol": {"posture_hold": {"kp_nm_per_rad": 1000, "kd_nm_s_per_rad": 20, "settle_joint_speed_rad_s": 2}}}"#,
+    )
+    .unwrap();
+    ok.validate().unwrap();
+    assert_eq!(ok.protocol.posture_hold.unwrap().kp_nm_per_rad, 1000.0);
+    // An empty object turns the hold on with its defaults.
+    let default =
+        IdentSettings::from_json_overrides(r#"{"protocol": {"posture_hold": {}}}"#).unwrap();
+    assert_eq!(default.protocol.posture_hold, Some(PostureHold::default()));
 }
