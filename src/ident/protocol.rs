@@ -64,9 +64,9 @@ pub struct ProtocolSettings {
 /// Kp = 2000 N/m a fully stimulated group moves the wrist 4–16 cm, so τ_j of Table 5.2
 /// is measured up to 60–90° away from q₀ and R_j = τ₀ − τ_j mixes two postures. Held
 /// like this (a robot or exoskeleton that holds the arm's posture), τ_j is measured at
-/// q₀. The spring enters the step's linearisation ([`Stepper::step_with_spring`]): the
-/// same moments applied as loads held over a 1 ms step diverge on some DAS3 holds at
-/// 2000 N·m/rad.
+/// q₀. The spring enters the step's linearisation ([`Stepper::step_with_spring`]), so
+/// its gains are not bounded by an explicit step's limits (held over the step, the
+/// damping alone is unstable once Kd·h exceeds twice the held inertia).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PostureHold {
@@ -74,8 +74,8 @@ pub struct PostureHold {
     pub kd_nm_s_per_rad: f64,
     /// A held hold in which any DoF but pronation (which the hold leaves free) moves
     /// faster than this over the window is flagged: a static τ_j needs a still arm. On
-    /// DAS3 the held humerus can leave the shoulder girdle to turn against the GH joint,
-    /// and some stimulated holds then run away.
+    /// DAS3, with the humerus held, the stimulated deltoids can turn the shoulder girdle
+    /// instead, and some of those holds run away.
     pub settle_joint_speed_rad_s: f64,
 }
 
