@@ -43,7 +43,9 @@
 //!
 //! Initial values: σ̃_f = 1 (the residual's own scale), σ̃_n = 0.1 (a small fraction of it),
 //! ℓ_d = range_d / 2; or, for a warm start (re-identification between sessions), the given
-//! θ converted to the standardised units of the new data.
+//! θ converted to the standardised units of the new data. For GP-only fits the first
+//! L-BFGS step is bounded so that it changes no log hyperparameter by more than 1 (see
+//! `maximise`).
 //!
 //! # Cost of one evaluation (n points, m basis functions, k outputs)
 //!
@@ -865,25 +867,55 @@ fn maximise(
     free: [bool; N_HYPER],
     bounds: Bounds,
     budget: usize,
+    bound_first_step: bool,
 ) -> Result<([f64; N_HYPER], usize), GpError> {
     let free: Vec<usize> = (0..N_HYPER).filter(|&i| free[i]).collect();
     if free.is_empty() || budget == 0 {
         return Ok((theta0, 0));
     }
-    let scale = 1.0 / (obj.n_points() * obj.n_outputs()) as f64;
     let u0: Vec<f64> = free.iter().map(|&i| bounds.u_of(i, theta0[i])).collect();
     let search = RefCell::new(Search {
         obj,
         bounds,
         free,
         theta_base: theta0,
-        scale,
+        scale: 1.0,
         budget,
         evaluations: 0,
         cache: None,
         best: None,
         first_error: None,
     });
+    // The first L-BFGS step is −∇ (unit initial inverse Hessian, unit trial step), so its
+    // length is the gradient's. With `bound_first_step` the cost is scaled so that this
+    // step changes no log hyperparameter by more than 1, as GPML's `minimize` bounds its
+    // first step (1 / (1 + |∇|²) times −∇); later steps are set by the curvature pairs,
+    // which do not depend on the scale. Without it, a steep start (near noise-free data)
+    // can jump to the box edge where the SE part has collapsed into noise, and a GP-only
+    // model then predicts zero. Only GP-only fits use it: a semiparametric fit also starts
+    // from the GP-only optimum and keeps the better start, and with the bound its
+    // searches reach higher likelihoods on Table 5.2's data that generalise worse
+    // (default-arm deltoids 34 → 45 % held out) and hold fewer reaches (issue 4's default
+    // arm: 65 % success instead of ≥ 90 %).
+    {
+        let mut s = search.borrow_mut();
+        let per_datum = 1.0 / (s.obj.n_points() * s.obj.n_outputs()) as f64;
+        s.scale = per_datum;
+        if let Ok((_, g0)) = s.eval(&u0) {
+            let steepest = g0.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            if bound_first_step && steepest > 1.0 {
+                s.scale = per_datum / steepest;
+                let rescale = 1.0 / steepest;
+                if let Some((_, cost, grad)) = s.cache.as_mut() {
+                    *cost *= rescale;
+                    grad.iter_mut().for_each(|v| *v *= rescale);
+                }
+                if let Some(best) = s.best.as_mut() {
+                    best.cost *= rescale;
+                }
+            }
+        }
+    }
     let solver = LBFGS::new(MoreThuenteLineSearch::new(), 10)
         .with_tolerance_grad(1e-7)
         .and_then(|s| s.with_tolerance_cost(1e-11))
@@ -1160,8 +1192,14 @@ impl TorqueModel {
                             Some(h) => warm_theta(h, group, &scales, &bounds, &free, init),
                             None => init,
                         };
-                        let (theta, evals) =
-                            maximise(&mut obj, theta0, free, bounds, opts.max_evaluations)?;
+                        let (theta, evals) = maximise(
+                            &mut obj,
+                            theta0,
+                            free,
+                            bounds,
+                            opts.max_evaluations,
+                            variant == Variant::GpOnly,
+                        )?;
                         info.evaluations.push(evals);
                         for &k in group {
                             let mut t = theta;

@@ -215,3 +215,28 @@ fn bad_posture_hold_settings_name_the_field() {
         IdentSettings::from_json_overrides(r#"{"protocol": {"posture_hold": {}}}"#).unwrap();
     assert_eq!(default.protocol.posture_hold, Some(PostureHold::default()));
 }
+
+/// Near noise-free torques (the held default arm) give a steep likelihood at the
+/// data-driven start. The hyperparameter search must not jump from there to the corner
+/// where the SE part has collapsed into noise: GP-only then predicts zero (error 100 %).
+#[test]
+fn gp_only_search_does_not_collapse_on_near_noise_free_torques() {
+    let plant = Plant::new(default_model()).unwrap();
+    let groups = identify::stim_groups(plant.model(), &["rhomboids".into()]).unwrap();
+    let mut settings = IdentSettings::default();
+    settings.protocol.posture_hold = Some(PostureHold::default());
+    let data = identify::collect(&plant, &settings, &groups, &|_, _| {}).unwrap();
+    let id = identify::fit(
+        plant.model(),
+        &settings,
+        &groups,
+        data,
+        &FitOptions::default(),
+        None,
+    )
+    .unwrap();
+    let errors = &id.validation["rhomboids"];
+    println!("rhomboids, held out: {errors:?}");
+    assert!(errors.gp < 0.2, "GP-only {}", errors.gp);
+    assert!(errors.semiparametric < 0.2, "{}", errors.semiparametric);
+}
