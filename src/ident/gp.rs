@@ -874,12 +874,13 @@ fn maximise(
         return Ok((theta0, 0));
     }
     let u0: Vec<f64> = free.iter().map(|&i| bounds.u_of(i, theta0[i])).collect();
+    let per_datum = 1.0 / (obj.n_points() * obj.n_outputs()) as f64;
     let search = RefCell::new(Search {
         obj,
         bounds,
         free,
         theta_base: theta0,
-        scale: 1.0,
+        scale: per_datum,
         budget,
         evaluations: 0,
         cache: None,
@@ -897,15 +898,13 @@ fn maximise(
     // searches reach higher likelihoods on Table 5.2's data that generalise worse
     // (default-arm deltoids 34 → 45 % held out) and hold fewer reaches (issue 4's default
     // arm: 65 % success instead of ≥ 90 %).
-    {
+    if bound_first_step {
         let mut s = search.borrow_mut();
-        let per_datum = 1.0 / (s.obj.n_points() * s.obj.n_outputs()) as f64;
-        s.scale = per_datum;
         if let Ok((_, g0)) = s.eval(&u0) {
             let steepest = g0.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-            if bound_first_step && steepest > 1.0 {
-                s.scale = per_datum / steepest;
+            if steepest > 1.0 {
                 let rescale = 1.0 / steepest;
+                s.scale *= rescale;
                 if let Some((_, cost, grad)) = s.cache.as_mut() {
                     *cost *= rescale;
                     grad.iter_mut().for_each(|v| *v *= rescale);

@@ -1,6 +1,8 @@
 //! Shared helpers for the integration tests: locating `../shared` and reading its CSVs.
 #![allow(dead_code)]
 
+use fesarm::ident::gp::FitOptions;
+use fesarm::ident::identify::{self, IdentSettings, Identified, StimGroup};
 use fesarm::model::Model;
 use fesarm::sim::Plant;
 use std::path::PathBuf;
@@ -26,6 +28,12 @@ pub fn das3_model(dir: &std::path::Path) -> Model {
 
 pub fn das3_plant(dir: &std::path::Path) -> Plant {
     Plant::new(das3_model(dir)).expect("compile DAS3")
+}
+
+/// The whole protocol and the default fit (no priors), without progress reports.
+pub fn identify_arm(plant: &Plant, settings: &IdentSettings, groups: &[StimGroup]) -> Identified {
+    identify::identify(plant, settings, groups, &FitOptions::default(), &|_, _| {})
+        .expect("identification")
 }
 
 /// Numeric rows of a CSV file, skipping `#` comments and the header.

@@ -1,12 +1,12 @@
 //! The static controller, the closed loop, the feasibility map and the follower on the
 //! default arm, with an identification of it as the controller's knowledge.
 
+use crate::common::identify_arm;
 use fesarm::control::feasibility::{FeasibilitySettings, build_map, hold_error};
 use fesarm::control::follower::{FollowerSettings, reach, summarise};
 use fesarm::control::ik::{arm_dofs, wrist_ik};
 use fesarm::control::statics::{ClosedLoop, LoopSettings, Pid, PidGains};
 use fesarm::control::{ArmKnowledge, ControlError, ControllerSettings, StaticController};
-use fesarm::ident::gp::FitOptions;
 use fesarm::ident::identify::{self, IdentSettings, Identified};
 use fesarm::model::default_arm::default_model;
 use fesarm::sim::Plant;
@@ -24,14 +24,7 @@ fn identified() -> &'static Identified {
         let plant = plant();
         let groups = identify::stim_groups(plant.model(), &[]).unwrap();
         let settings = IdentSettings::default();
-        identify::identify(
-            &plant,
-            &settings,
-            &groups,
-            &FitOptions::default(),
-            &|_, _| {},
-        )
-        .unwrap()
+        identify_arm(&plant, &settings, &groups)
     })
 }
 

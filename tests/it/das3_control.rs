@@ -6,7 +6,6 @@ use crate::common::*;
 use fesarm::control::ArmKnowledge;
 use fesarm::control::follower::summarise;
 use fesarm::control::ik::{arm_dofs, wrist_ik};
-use fesarm::ident::gp::FitOptions;
 use fesarm::ident::identify::{self, IdentSettings};
 use fesarm::sim::kinematics::distance_m;
 
@@ -47,16 +46,7 @@ fn das3_quasi_static_reaches_end_within_three_centimetres() {
     let groups = identify::stim_groups(plant.model(), &[]).unwrap();
     assert_eq!(groups.len(), 9);
     let settings = IdentSettings::default();
-    let data = identify::collect(&plant, &settings, &groups, &|_, _| {}).unwrap();
-    let id = identify::fit(
-        plant.model(),
-        &settings,
-        &groups,
-        data,
-        &FitOptions::default(),
-        None,
-    )
-    .unwrap();
+    let id = identify_arm(&plant, &settings, &groups);
     check_held_out_validation(&id);
     let k = ArmKnowledge::new(&id, &plant).unwrap();
     let (map, results) = reaches_to_grid_target(&plant, &id, &k, REACH_TARGET_GRID);

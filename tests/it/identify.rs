@@ -2,7 +2,7 @@
 //! quick): stimulation groups, determinism across thread counts, the JSON round trip and
 //! the errors for bad input.
 
-use fesarm::ident::gp::FitOptions;
+use crate::common::identify_arm;
 use fesarm::ident::identify::{self, IdentError, IdentSettings, Identified};
 use fesarm::ident::protocol::PostureHold;
 use fesarm::ident::targets::GridSpec;
@@ -32,18 +32,7 @@ fn identify_with_threads(threads: usize) -> Identified {
         .num_threads(threads)
         .build()
         .unwrap();
-    pool.install(|| {
-        let data = identify::collect(&plant, &settings, &groups, &|_, _| {}).unwrap();
-        identify::fit(
-            plant.model(),
-            &settings,
-            &groups,
-            data,
-            &FitOptions::default(),
-            None,
-        )
-        .unwrap()
-    })
+    pool.install(|| identify_arm(&plant, &settings, &groups))
 }
 
 #[test]
@@ -225,16 +214,7 @@ fn gp_only_search_does_not_collapse_on_near_noise_free_torques() {
     let groups = identify::stim_groups(plant.model(), &["rhomboids".into()]).unwrap();
     let mut settings = IdentSettings::default();
     settings.protocol.posture_hold = Some(PostureHold::default());
-    let data = identify::collect(&plant, &settings, &groups, &|_, _| {}).unwrap();
-    let id = identify::fit(
-        plant.model(),
-        &settings,
-        &groups,
-        data,
-        &FitOptions::default(),
-        None,
-    )
-    .unwrap();
+    let id = identify_arm(&plant, &settings, &groups);
     let errors = &id.validation["rhomboids"];
     println!("rhomboids, held out: {errors:?}");
     assert!(errors.gp < 0.2, "GP-only {}", errors.gp);

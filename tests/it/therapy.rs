@@ -2,11 +2,11 @@
 //! the patient's voluntary capacity rises, the stimulation falls, while the hold stays
 //! near its goal.
 
+use crate::common::identify_arm;
 use fesarm::control::assist::AssistSettings;
 use fesarm::control::statics::{ClosedLoop, LoopSettings, goal_at};
 use fesarm::control::therapy::{AssistedPatient, EmgSettings};
 use fesarm::control::{ArmKnowledge, ControllerSettings, StaticController};
-use fesarm::ident::gp::FitOptions;
 use fesarm::ident::identify::{self, IdentSettings, Identified};
 use fesarm::model::default_arm::default_model;
 use fesarm::physio::{PatientProfile, VirtualPatient};
@@ -16,14 +16,7 @@ use fesarm::sim::kinematics::distance_m;
 fn identify(plant: &Plant) -> Identified {
     let settings = IdentSettings::default();
     let groups = identify::stim_groups(plant.model(), &[]).expect("the 9 channels");
-    identify::identify(
-        plant,
-        &settings,
-        &groups,
-        &FitOptions::default(),
-        &|_, _| {},
-    )
-    .expect("identification")
+    identify_arm(plant, &settings, &groups)
 }
 
 #[test]
