@@ -1,4 +1,5 @@
-//! Shared helpers for the integration tests: locating `../shared` and reading its CSVs.
+//! Shared helpers for the integration tests: locating `../shared`, reading its CSVs, and
+//! identifying an arm with the default fit.
 #![allow(dead_code)]
 
 use fesarm::ident::gp::FitOptions;
