@@ -2,10 +2,11 @@
 //!
 //! `StreamEmg` is where the safety rules of a live stream live: a frame is checked
 //! against the stream's last sequence number (a duplicate or an older frame is dropped
-//! and counted), then fed to the session's actor; if no frame arrives for
-//! [`STALL_TIMEOUT`], or the client goes away, or the server drains, the session's
-//! stimulation is stopped at once and the event logged (stall and drain also send a
-//! zero-stimulation update to the client).
+//! and counted), then fed to the session's actor; if no control update completes for
+//! [`STALL_TIMEOUT`] (no frames, frames too short to complete one, or a busy actor), or
+//! the client goes away, or the server drains, the session's stimulation is stopped at
+//! once and the event logged (stall and drain also send a zero-stimulation update to
+//! the client).
 
 use crate::service::engine::EmgBlock;
 use crate::service::session::{SessionHandle, StopReason, Stopped};
@@ -27,7 +28,8 @@ pub mod pb {
 
 use pb::fes_arm_server::FesArm;
 
-/// A stream that sends nothing for this long has stalled (issue 6: 200 ms).
+/// A stream with no completed control update for this long has stalled (issue 6: 200 ms;
+/// issue 19: progress, not frames).
 pub const STALL_TIMEOUT: Duration = Duration::from_millis(200);
 
 /// Largest gRPC message (bytes).
@@ -140,6 +142,54 @@ fn zero_update(
 
 type Out = mpsc::Sender<Result<pb::StimulationUpdate, Status>>;
 
+/// How long to wait before the stream stalls: what is left of [`STALL_TIMEOUT`] since the
+/// last completed update; after a stall, until the device is back (no second stall).
+fn stall_wait(stalled: bool, progress_at: Instant) -> Duration {
+    if stalled {
+        Duration::from_secs(86_400)
+    } else {
+        STALL_TIMEOUT.saturating_sub(progress_at.elapsed())
+    }
+}
+
+/// Count a stall and send its zero-stimulation update: the actor's stop when it answered
+/// (`st`), else every channel off at the last update's time (the actor is busy; its
+/// stop is queued and logged when it runs). False when the client has gone.
+async fn send_stall(
+    service: &Service,
+    h: &SessionHandle,
+    out: &Out,
+    st: Option<Stopped>,
+    last_t_s: f64,
+    seq: u64,
+    rejected: u64,
+) -> bool {
+    h.counters.stalls.fetch_add(1, Ordering::Relaxed);
+    service.metrics.stalls.fetch_add(1, Ordering::Relaxed);
+    tracing::warn!(session = %h.id, "no control update for 200 ms: stimulation to zero");
+    let st = st.unwrap_or_else(|| Stopped {
+        t_s: last_t_s,
+        updates: 0,
+        commands: h
+            .spec
+            .recruitment
+            .channels()
+            .iter()
+            .enumerate()
+            .map(|(channel, c)| crate::stim::StimCommand::off(channel, c.frequency_hz, last_t_s))
+            .collect(),
+    });
+    let up = zero_update(
+        h,
+        &st,
+        pb::UpdateReason::Stall,
+        seq,
+        rejected,
+        "no control update for 200 ms".into(),
+    );
+    out.send(Ok(up)).await.is_ok()
+}
+
 /// The body of one `StreamEmg` call.
 async fn run_stream(
     service: Arc<Service>,
@@ -197,28 +247,30 @@ async fn run_stream(
     tracing::info!(session = %session_id, "EMG stream opened");
     let mut last_seq: Option<u64> = None;
     let mut rejected: u64 = 0;
+    // The stall rule counts control progress, not frames (issue 19): the deadline runs
+    // from the last completed update (or the stream's start), whether the device sends
+    // nothing, sends frames too short to complete an update, or the actor is busy.
+    let mut progress_at = Instant::now();
     let mut stalled = false;
+    let mut last_t_s = 0.0;
     let mut next = Some(first);
     let end: Option<StopReason> = loop {
         let frame = match next.take() {
             Some(f) => f,
             None => {
+                let wait = stall_wait(stalled, progress_at);
                 tokio::select! {
-                    // After a stall, wait for the device as long as it takes.
-                    r = tokio::time::timeout(if stalled { Duration::from_secs(86_400) } else { STALL_TIMEOUT }, inbound.message()) => match r {
+                    r = tokio::time::timeout(wait, inbound.message()) => match r {
                         Err(_) if !stalled => {
                             stalled = true;
-                            h.counters.stalls.fetch_add(1, Ordering::Relaxed);
-                            service.metrics.stalls.fetch_add(1, Ordering::Relaxed);
-                            tracing::warn!(session = %session_id, "EMG stream stalled for more than 200 ms: stimulation to zero");
-                            if let Some(st) = service.stop_stimulation(&h, StopReason::Stall).await {
-                                let up = zero_update(&h, &st, pb::UpdateReason::Stall, last_seq.unwrap_or(0), rejected, "EMG stream stalled for more than 200 ms".into());
-                                if out.send(Ok(up)).await.is_err() { break Some(StopReason::Disconnect); }
+                            let st = service.stop_stimulation(&h, StopReason::Stall).await;
+                            if !send_stall(&service, &h, &out, st, last_t_s, last_seq.unwrap_or(0), rejected).await {
+                                break Some(StopReason::Disconnect);
                             }
                             continue;
                         }
                         Err(_) => continue,
-                        Ok(Ok(Some(f))) => { stalled = false; f }
+                        Ok(Ok(Some(f))) => f,
                         Ok(Ok(None)) => break Some(StopReason::Disconnect),
                         Ok(Err(e)) => {
                             let _ = out.send(Err(Status::invalid_argument(format!("a frame could not be decoded: {}", e.message())))).await;
@@ -259,10 +311,46 @@ async fn run_stream(
             }
         }
         let block = block_of(frame);
-        match service.emg_block(&h, block, received).await {
+        // The deadline also runs while the actor works on the frame: a stall then sends
+        // the zero update at once and queues the actor's stop behind the frame; the
+        // frame's own updates, computed before that stop, are stale and not sent.
+        let reply = service.emg_block(&h, block, received);
+        tokio::pin!(reply);
+        let mut stale = false;
+        let result = loop {
+            let wait = stall_wait(stalled, progress_at);
+            tokio::select! {
+                r = &mut reply => break r,
+                _ = tokio::time::sleep(wait), if !stalled => {
+                    stalled = true;
+                    stale = true;
+                    let stopper = service.clone();
+                    let busy = h.clone();
+                    tokio::spawn(async move {
+                        stopper.stop_stimulation(&busy, StopReason::Stall).await;
+                    });
+                    if !send_stall(&service, &h, &out, None, last_t_s, last_seq.unwrap_or(0), rejected).await {
+                        break Err(ApiError::Unavailable("the client went away".into()));
+                    }
+                }
+            }
+        };
+        if out.is_closed() {
+            break Some(StopReason::Disconnect);
+        }
+        match result {
             Ok(updates) => {
                 last_seq = Some(seq);
                 h.counters.frames_accepted.fetch_add(1, Ordering::Relaxed);
+                if stale {
+                    tracing::warn!(session = %session_id, seq, updates = updates.len(), "a frame's updates came after a stall: not sent");
+                    continue;
+                }
+                if let Some(u) = updates.last() {
+                    progress_at = Instant::now();
+                    stalled = false;
+                    last_t_s = u.t_s;
+                }
                 for u in updates {
                     let msg = pb::StimulationUpdate {
                         session_id: session_id.clone(),

@@ -32,10 +32,11 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
-    /// One stimulation update of the static controller (GP means of every model, the
-    /// hand Jacobian, the PID and the BVLS solve), median µs over the identification's
-    /// postures; the baseline is the Schearer lab's excitation step on the same R and τ_d
-    /// (regularised normal equations, then clamping to [0, 1]).
+    /// The treatment loop's whole update as a session runs it (1/30 s of EMG in,
+    /// commands out, 1/30 s of the simulated patient), median µs; beside it one update of
+    /// the static controller alone (GP means, hand Jacobian, PID, BVLS solve), whose
+    /// baseline is the Schearer lab's excitation step on the same R and τ_d (regularised
+    /// normal equations, then clamping to [0, 1]).
     Control {
         #[arg(long, default_value = "default")]
         model: String,
@@ -138,89 +139,137 @@ fn control(model: &str, ident: &std::path::Path, json: bool) -> Result<(), CliEr
         }
         base.push(t0.elapsed().as_secs_f64() * 1e6 / cases.len() as f64);
     }
-    let emg_us = emg_influenced_update(&plant, &k, &cases)?;
     let update_us = median(&mut per_update);
     let base_us = median(&mut base);
+    let tick = treatment_tick(&plant, &id, &k)?;
     report(
         json,
         serde_json::json!({
             "model": plant.model().name, "groups": m, "postures": cases.len(),
             "update_median_us": update_us, "clamped_baseline_median_us": base_us,
             "ratio_to_baseline": update_us / base_us,
-            "emg_influenced_update_median_us": emg_us,
+            "loop_update_median_us": tick.median_us,
+            "loop_update_p99_us": tick.p99_us,
+            "loop_updates_timed": tick.updates,
+            "loop_ratio_to_controller_update": tick.median_us / update_us,
         }),
         format!(
-            "one control update ({m} groups): {update_us:.1} µs median over {} postures; clamped normal-equations baseline {base_us:.1} µs ({:.2}×)\n\
-             one EMG-influenced update (8 EMG channels of 2 kHz for 1/30 s, the control update, assist, {m} stimulator commands through the safety limiter): {emg_us:.1} µs median",
+            "static controller update ({m} groups): {update_us:.1} µs median over {} postures; clamped normal-equations baseline {base_us:.1} µs ({:.2}×)\n\
+             the treatment loop's whole update (a session's engine: {} EMG channels of 1/30 s in, the controller, the EMG layer, {m} commands through recruitment and the safety limiter, 1/30 s of the simulated patient): {:.1} µs median, p99 {:.1} µs over {} updates ({:.2}× the controller update alone)",
             cases.len(),
-            update_us / base_us
+            update_us / base_us,
+            tick.channels,
+            tick.median_us,
+            tick.p99_us,
+            tick.updates,
+            tick.median_us / update_us
         ),
     );
     Ok(())
 }
 
-/// Median µs of one EMG-influenced update (issue 5): processing 1/30 s of 8-channel
-/// 2 kHz EMG with one pulse per channel, the static controller's update, the assist
-/// layer, and one command per group through recruitment and the safety limiter.
-fn emg_influenced_update(
+struct TickTiming {
+    median_us: f64,
+    p99_us: f64,
+    updates: usize,
+    channels: usize,
+}
+
+/// The whole control update as a service session runs it (issue 19): a
+/// [`crate::service::engine::Engine`] (the adapter around the one treatment loop) fed
+/// 1/30 s blocks of synthetic 2 kHz EMG on the default 8 channels, with the default
+/// virtual patient between the stimulation and the simulator. Each sample is one update:
+/// the block's EMG processing, the controller, the EMG layer, recruitment, the limiter
+/// and one update period of plant steps.
+fn treatment_tick(
     plant: &crate::sim::Plant,
+    id: &crate::ident::identify::Identified,
     k: &crate::control::ArmKnowledge,
-    cases: &[(Vec<f64>, crate::control::Goal)],
-) -> Result<f64, CliError> {
-    use crate::control::assist::{AssistSettings, assist};
-    use crate::control::{ControllerSettings, StaticController};
-    use crate::emg::{EmgProcessor, EmgSynthesizer, MvcCalibration, ProcessorConfig, Pulse};
-    use crate::stim::{ChannelRecruitment, Recruitment, SafetyLimiter, SafetyLimits};
-    const CHANNELS: usize = 8;
-    const FS_HZ: f64 = 2000.0;
-    let frames = (FS_HZ / 30.0).round() as usize;
+) -> Result<TickTiming, CliError> {
+    use crate::control::assist::AssistSettings;
+    use crate::emg::{EmgSynthesizer, ProcessorConfig};
+    use crate::service::engine::{EmgBlock, EmgSetup, Engine, EngineSpec};
+    use crate::stim::{Recruitment, SafetyLimits};
     let m = k.ngroups();
-    let emg_err = |e: crate::emg::EmgError| CliError::Usage(e.to_string());
-    let stim_err = |e: crate::stim::StimError| CliError::Usage(e.to_string());
-    let mut synth =
-        EmgSynthesizer::new(Default::default(), FS_HZ, &[0.5; CHANNELS], 7).map_err(emg_err)?;
-    let activation = vec![0.3; frames * CHANNELS];
-    let mut emg = vec![0.0; frames * CHANNELS];
+    let emg = EmgSetup::default_for(&k.group_names);
+    let channels = emg.channel_groups.len();
+    let update_hz = 30.0;
+    let spec = EngineSpec {
+        groups: k.group_names.clone(),
+        processor: ProcessorConfig::default(),
+        limits: SafetyLimits {
+            channels: m,
+            ..SafetyLimits::default()
+        },
+        recruitment: Recruitment::default_channels(m),
+        controller: crate::control::ControllerSettings::default(),
+        update_hz,
+        h_s: 0.003,
+        aux_steps: 100,
+        goal_wrist_m: None,
+        assist: AssistSettings::default(),
+        profile: Some(default_profile_for(plant.model())),
+        emg,
+    };
+    let x_rest = plant.passive_equilibrium(None)?.x;
+    let mut engine = Engine::new(plant, &spec, Some((k, id)), None, &x_rest)
+        .map_err(|e| CliError::Usage(format!("the session's engine: {e}")))?;
+    // Quiet EMG at 5 % of MVC, 1/30 s per block (66 or 67 samples, as a device sends).
+    let fs_hz = spec.emg.fs_hz;
+    let total = (fs_hz * 20.0) as usize;
+    let mut synth = EmgSynthesizer::new(Default::default(), fs_hz, &vec![0.5; channels], 7)
+        .map_err(|e| CliError::Usage(e.to_string()))?;
+    let mut record = vec![0.0; total * channels];
     synth
-        .synthesize(&activation, &[], &mut emg)
-        .map_err(emg_err)?;
-    let mvc = MvcCalibration::new(vec![0.4; CHANNELS]).map_err(emg_err)?;
-    let mut processor =
-        EmgProcessor::new(ProcessorConfig::default(), FS_HZ, &mvc).map_err(emg_err)?;
-    let pulses: Vec<Pulse> = (0..CHANNELS)
-        .map(|channel| Pulse { channel, frame: 3 })
-        .collect();
-    let mut envelope = vec![0.0; emg.len()];
-    let recruitment = Recruitment::new(vec![ChannelRecruitment::default(); m]).map_err(stim_err)?;
-    let mut limiter = SafetyLimiter::new(SafetyLimits {
-        channels: m,
-        ..SafetyLimits::default()
-    })
-    .map_err(stim_err)?;
-    let mut ctl = StaticController::new(k, ControllerSettings::default())?;
-    let settings = AssistSettings::default();
-    let u_max = vec![1.0; m];
+        .synthesize(&vec![0.05; total * channels], &[], &mut record)
+        .map_err(|e| CliError::Usage(e.to_string()))?;
     let mut times = Vec::new();
-    let mut t_s = 0.0;
-    for _ in 0..200 {
-        let t0 = Instant::now();
-        for (q, goal) in cases {
-            processor
-                .process(&emg, &pulses, &mut envelope)
-                .map_err(emg_err)?;
-            let last = &envelope[envelope.len() - CHANNELS..];
-            let voluntary: Vec<f64> = (0..m)
-                .map(|g| last.get(g).copied().unwrap_or(0.0))
-                .collect();
-            let up = ctl.update(plant, q, goal, 1.0 / 30.0)?;
-            let a = assist(&settings, &up.u, &voluntary, &u_max)?;
-            let commands = recruitment.commands(&a.u_fes, t_s).map_err(stim_err)?;
-            std::hint::black_box(limiter.limit_all(&commands).map_err(stim_err)?);
-            t_s += 1.0 / 30.0;
+    let mut at = 0usize;
+    let mut block_index = 0usize;
+    let mut block = EmgBlock::default();
+    while times.len() < 600 {
+        let end = ((block_index + 1) as f64 * fs_hz / update_hz).round() as usize;
+        let (from, to) = (at % total, (at % total) + (end - at));
+        if to > total {
+            at = end;
+            block_index += 1;
+            continue;
         }
-        times.push(t0.elapsed().as_secs_f64() * 1e6 / cases.len() as f64);
+        block.samples = (0..channels)
+            .map(|c| (from..to).map(|f| record[f * channels + c]).collect())
+            .collect();
+        let t0 = Instant::now();
+        let ups = engine
+            .emg(&block)
+            .map_err(|e| CliError::Usage(format!("the session's engine: {e}")))?;
+        let us = t0.elapsed().as_secs_f64() * 1e6;
+        if ups.len() == 1 {
+            times.push(us);
+        }
+        at = end;
+        block_index += 1;
     }
-    Ok(median(&mut times))
+    let updates = times.len();
+    let median_us = median(&mut times);
+    let p99_us = times[(updates * 99 / 100).min(updates - 1)];
+    Ok(TickTiming {
+        median_us,
+        p99_us,
+        updates,
+        channels,
+    })
+}
+
+/// The default virtual patient on `model`: its weakest groups, spastic flexors and
+/// co-activated muscles as far as the model has them (DAS3 names its muscles otherwise
+/// than the default arm), the rest of the profile as it is.
+fn default_profile_for(model: &crate::model::Model) -> crate::physio::PatientProfile {
+    let mut p = crate::physio::PatientProfile::default();
+    let known = |name: &String| !model.select_muscles(name).is_empty();
+    p.groups.retain(|name, _| known(name));
+    p.spasticity.muscles.retain(known);
+    p.drive.coactivated.retain(known);
+    p
 }
 
 fn median(v: &mut [f64]) -> f64 {

@@ -58,6 +58,7 @@ pub fn demo(options: &DemoOptions) -> Result<(), CliError> {
         bar.finish_and_clear();
     }
     let plots = super::plots::write_all(&report, &options.out)?;
+    let commands = write_commands(&report, &options.out)?;
     let wall_s = started.elapsed().as_secs_f64();
     if options.json {
         let value = serde_json::json!({
@@ -67,6 +68,9 @@ pub fn demo(options: &DemoOptions) -> Result<(), CliError> {
             "target_m": report.target_m,
             "starts_m": report.starts_m,
             "plots": plots.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
+            "commands_csv": commands.display().to_string(),
+            "limits": report.limits,
+            "update_hz": settings.follower.loop_settings.update_hz,
             "sessions": report.sessions,
         });
         let text = serde_json::to_string_pretty(&value)
@@ -76,6 +80,46 @@ pub fn demo(options: &DemoOptions) -> Result<(), CliError> {
         print_table(&report, wall_s, &plots);
     }
     Ok(())
+}
+
+/// Every command the limiter passed in every trial, one row per update and channel
+/// (`commands.csv` in `out`): what a stimulator would have received.
+fn write_commands(report: &RehabReport, out: &std::path::Path) -> Result<PathBuf, CliError> {
+    use std::fmt::Write as _;
+    let mut text = String::from(
+        "session,controller,trial,update,channel,current_ma,pulse_width_us,frequency_hz,t_s\n",
+    );
+    for s in &report.sessions {
+        for name in CONTROLLERS {
+            let Some(c) = s.controllers.get(name) else {
+                continue;
+            };
+            for (trial, t) in c.trials.iter().enumerate() {
+                for (update, commands) in t.commands.iter().enumerate() {
+                    for c in commands {
+                        // Writing to a String cannot fail.
+                        writeln!(
+                            text,
+                            "{},{name},{trial},{update},{},{},{},{},{}",
+                            s.index,
+                            c.channel,
+                            c.current_ma,
+                            c.pulse_width_us,
+                            c.frequency_hz,
+                            c.t_s
+                        )
+                        .ok();
+                    }
+                }
+            }
+        }
+    }
+    let path = out.join("commands.csv");
+    std::fs::write(&path, text).map_err(|source| CliError::Io {
+        path: path.display().to_string(),
+        source,
+    })?;
+    Ok(path)
 }
 
 fn stage_label(stage: Stage) -> String {

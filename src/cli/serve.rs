@@ -4,6 +4,7 @@ use super::io::CliError;
 use crate::api::{self, ServeConfig};
 use crate::service::ServiceOptions;
 use crate::service::auth::{self, Role};
+use crate::stim::StimulatorEnvelope;
 use crate::store::Store;
 use clap::Subcommand;
 use std::net::SocketAddr;
@@ -26,6 +27,33 @@ pub struct ServeArgs {
     /// Threads of the identification pool (default: all cores but one).
     #[arg(long)]
     pub ident_threads: Option<usize>,
+    /// The deployment's stimulator range, a JSON file with any of `max_current_ma`,
+    /// `min_pulse_width_us`, `max_pulse_width_us`, `min_frequency_hz`,
+    /// `max_frequency_hz` (default: a Hasomed RehaStim 2, 0–130 mA, 20–500 µs,
+    /// 0.98–125 Hz). Every patient's limits and recruitment must lie inside it.
+    #[arg(long, env = "FESARM_STIMULATOR_ENVELOPE", value_name = "FILE")]
+    pub stimulator_envelope: Option<PathBuf>,
+}
+
+/// The envelope in `path`, every field checked and named on error.
+fn read_envelope(path: &std::path::Path) -> Result<StimulatorEnvelope, CliError> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| CliError::Usage(format!("--stimulator-envelope {}: {e}", path.display())))?;
+    let envelope: StimulatorEnvelope = serde_path_to_error::deserialize(
+        &mut serde_json::Deserializer::from_str(&text),
+    )
+    .map_err(|e| {
+        CliError::Usage(format!(
+            "--stimulator-envelope {}: `{}`: {}",
+            path.display(),
+            e.path(),
+            e.inner()
+        ))
+    })?;
+    envelope
+        .validate()
+        .map_err(|e| CliError::Usage(format!("--stimulator-envelope {}: {e}", path.display())))?;
+    Ok(envelope)
 }
 
 #[derive(Debug, Subcommand)]
@@ -103,6 +131,10 @@ pub fn serve(args: ServeArgs) -> Result<(), CliError> {
             return Err(CliError::Usage("--ident-threads: between 1 and 256".into()));
         }
         options.ident_threads = n;
+    }
+    if let Some(path) = &args.stimulator_envelope {
+        options.envelope = read_envelope(path)?;
+        tracing::info!(envelope = ?options.envelope, "stimulator envelope");
     }
     let cfg = ServeConfig {
         db: args.db,
@@ -268,4 +300,33 @@ pub fn healthcheck(url: &str) -> Result<bool, CliError> {
     let _ = s.read_to_end(&mut buf);
     let head = String::from_utf8_lossy(&buf);
     Ok(head.starts_with("HTTP/1.1 200") || head.starts_with("HTTP/1.0 200"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn envelope_from(tag: &str, text: &str) -> Result<StimulatorEnvelope, CliError> {
+        let path =
+            std::env::temp_dir().join(format!("fesarm-envelope-{tag}-{}.json", std::process::id()));
+        std::fs::write(&path, text).expect("temp file");
+        let out = read_envelope(&path);
+        std::fs::remove_file(&path).ok();
+        out
+    }
+
+    #[test]
+    fn an_envelope_file_is_read_and_checked_by_field() {
+        let e = envelope_from("ok", r#"{"max_current_ma": 100.0}"#).unwrap();
+        assert_eq!(e.max_current_ma, 100.0);
+        assert_eq!(
+            e.max_pulse_width_us,
+            StimulatorEnvelope::default().max_pulse_width_us
+        );
+        let unknown = envelope_from("unknown", r#"{"max_curent_ma": 100.0}"#).unwrap_err();
+        assert!(unknown.to_string().contains("max_curent_ma"), "{unknown}");
+        let bad = envelope_from("bad", r#"{"max_pulse_width_us": 10.0}"#).unwrap_err();
+        assert!(bad.to_string().contains("max_pulse_width_us"), "{bad}");
+        assert!(read_envelope(std::path::Path::new("/nonexistent/envelope.json")).is_err());
+    }
 }

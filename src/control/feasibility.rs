@@ -11,10 +11,8 @@
 
 use super::ik::wrist_ik;
 use super::path::FeasibleSet;
-use super::statics::{
-    ArmKnowledge, ClosedLoop, ControlError, ControllerSettings, Goal, LoopSettings,
-    StaticController, invalid,
-};
+use super::statics::{ArmKnowledge, ControlError, ControllerSettings, Goal, LoopSettings, invalid};
+use super::treatment::{PatientSide, TreatmentLoop};
 use crate::ident::config::config_angles;
 use crate::ident::identify::Identified;
 use crate::ident::targets::GridSpec;
@@ -160,8 +158,9 @@ impl FeasibilityMap {
     }
 }
 
-/// Hold `goal` from rest at joint angles `q` for `hold_s`: the mean wrist error over the
-/// last 10 % of the hold (m).
+/// Hold `goal` from rest at joint angles `q` for `hold_s` with the thesis's simulated
+/// subject ([`PatientSide::paralysed`]) in the one treatment loop: the mean wrist error
+/// over the last 10 % of the hold's updates (m).
 pub fn hold_error(
     plant: &Plant,
     knowledge: &ArmKnowledge,
@@ -169,22 +168,24 @@ pub fn hold_error(
     goal: &Goal,
     settings: &FeasibilitySettings,
 ) -> Result<f64, ControlError> {
-    let ctl = StaticController::new(knowledge, settings.controller.clone())?;
-    let x0 = plant.state_at(q, true);
-    let mut lp = ClosedLoop::new(plant, ctl, x0, settings.loop_settings.clone())?;
-    let steps = (settings.hold_s / settings.loop_settings.h_s)
+    let mut lp = TreatmentLoop::placed(
+        plant,
+        knowledge,
+        settings.loop_settings.clone(),
+        settings.controller.clone(),
+        PatientSide::paralysed(knowledge.ngroups()),
+        q,
+    )?;
+    lp.set_goal(goal.clone());
+    let updates = (settings.hold_s * settings.loop_settings.update_hz)
         .round()
         .max(1.0) as usize;
-    let window = (steps / 10).max(1);
+    let window = (updates / 10).max(1);
     let mut sum = 0.0;
-    for k in 0..steps {
-        lp.step(goal)?;
-        if k + window >= steps {
-            let w = lp.wrist_m();
-            sum += ((0..3)
-                .map(|i| (w[i] - goal.wrist_m[i]).powi(2))
-                .sum::<f64>())
-            .sqrt();
+    for k in 0..updates {
+        lp.tick(None)?;
+        if k + window >= updates {
+            sum += distance_m(&lp.wrist_m(), &goal.wrist_m);
         }
     }
     Ok(sum / window as f64)

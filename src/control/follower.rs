@@ -9,12 +9,11 @@
 
 use super::feasibility::FeasibilityMap;
 use super::path::{PathOptions, PathStart};
-use super::statics::{
-    Actuation, ArmKnowledge, ClosedLoop, ControlError, ControllerSettings, Goal, LoopSettings,
-    StaticController, invalid,
-};
+use super::statics::{ArmKnowledge, ControlError, ControllerSettings, Goal, LoopSettings, invalid};
+use super::treatment::{PatientSide, TreatmentLoop};
 use crate::sim::Plant;
 use crate::sim::kinematics::distance_m;
+use crate::stim::StimCommand;
 use serde::{Deserialize, Serialize};
 
 /// What the follower does with a waypoint it cannot reach after its retries.
@@ -88,7 +87,16 @@ pub struct TracePoint {
     pub waypoint: usize,
     /// Distance to that waypoint (m).
     pub error_m: f64,
+    /// The group excitations the passed commands deliver.
     pub u: Vec<f64>,
+    /// What the stimulation policy decided, before recruitment and the limiter.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub u_fes: Vec<f64>,
+    #[serde(default)]
+    pub voluntary_share: f64,
+    /// The commands the limiter passed, one per group.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub commands: Vec<StimCommand>,
 }
 
 /// The outcome and metrics of one reach (§6.2).
@@ -117,8 +125,8 @@ pub struct ReachResult {
     pub trace: Vec<TracePoint>,
 }
 
-/// Reach from feasible point `start` of `map` to `target_m`, the controller's excitation
-/// going to the plant as it is.
+/// Reach from feasible point `start` of `map` to `target_m` with the thesis's simulated
+/// subject ([`PatientSide::paralysed`]).
 pub fn reach(
     plant: &Plant,
     knowledge: &ArmKnowledge,
@@ -127,11 +135,13 @@ pub fn reach(
     target_m: [f64; 3],
     settings: &FollowerSettings,
 ) -> Result<ReachResult, ControlError> {
-    reach_with(plant, knowledge, map, start, target_m, settings, None)
+    let side = PatientSide::paralysed(knowledge.ngroups());
+    reach_with(plant, knowledge, map, start, target_m, settings, side)
 }
 
-/// [`reach`] with an [`Actuation`] between controller and plant: a patient in the loop
-/// and the layer that decides their stimulation ([`super::therapy`]).
+/// [`reach`] with `side` in the loop: a patient, their EMG and the policy that decides
+/// their stimulation ([`super::therapy`]). Every update runs the one
+/// [`TreatmentLoop`]; the trace records the commands the limiter passed.
 pub fn reach_with(
     plant: &Plant,
     knowledge: &ArmKnowledge,
@@ -139,7 +149,7 @@ pub fn reach_with(
     start: usize,
     target_m: [f64; 3],
     settings: &FollowerSettings,
-    actuation: Option<&mut dyn Actuation>,
+    side: PatientSide<'_>,
 ) -> Result<ReachResult, ControlError> {
     settings.validate()?;
     map.check(knowledge)?;
@@ -168,12 +178,22 @@ pub fn reach_with(
         .map(|&k| &map.points[feasible[k]])
         .collect();
     let first = points[0];
-    let ctl = StaticController::new(knowledge, settings.controller.clone())?;
-    let x0 = plant.state_at(&first.q_rad, true);
-    let mut lp = ClosedLoop::new(plant, ctl, x0, settings.loop_settings.clone())?;
-    lp.actuation = actuation.map(|a| Box::new(a) as Box<dyn Actuation + '_>);
-    let h = settings.loop_settings.h_s;
-    let period_steps = (settings.time_switch_s / h).round().max(1.0) as usize;
+    let mut lp = TreatmentLoop::placed(
+        plant,
+        knowledge,
+        settings.loop_settings.clone(),
+        settings.controller.clone(),
+        side,
+        &first.q_rad,
+    )?;
+    let update_hz = settings.loop_settings.update_hz;
+    let period_s = 1.0 / update_hz;
+    let period_updates = (settings.time_switch_s * update_hz).round().max(1.0) as usize;
+    let ramp_updates = (settings.goal_ramp_s * update_hz).round() as usize;
+    let m = knowledge.ngroups();
+    let mut stimulation_s = vec![0.0; m];
+    let mut max_du = 0.0f64;
+    let mut u_prev = vec![0.0; m];
     let mut trace = Vec::new();
     let mut time_to_target = None;
     let mut stopped = false;
@@ -184,52 +204,44 @@ pub fn reach_with(
     'waypoints: loop {
         let goal = points[k].goal();
         let from = points[k.saturating_sub(1)].goal();
-        let ramp_steps = (settings.goal_ramp_s / h).round() as usize;
         let mut tries = 0;
         loop {
-            for step in 0..period_steps {
-                let updates = lp.update_times_s.len();
+            for update in 0..period_updates {
                 // The goal glides from the previous waypoint over the first `goal_ramp_s`
                 // (smoothstep), so that a switch is not a step in q_d.
-                let glide;
-                let aim = if tries == 0 && step < ramp_steps {
-                    let r = step as f64 / ramp_steps as f64;
-                    let w = r * r * (3.0 - 2.0 * r);
-                    glide = Goal {
-                        wrist_m: std::array::from_fn(|i| {
-                            from.wrist_m[i] + w * (goal.wrist_m[i] - from.wrist_m[i])
-                        }),
-                        config_rad: std::array::from_fn(|i| {
-                            from.config_rad[i] + w * (goal.config_rad[i] - from.config_rad[i])
-                        }),
-                        q_rad: from
-                            .q_rad
-                            .iter()
-                            .zip(&goal.q_rad)
-                            .map(|(a, b)| a + w * (b - a))
-                            .collect(),
-                    };
-                    &glide
+                let aim = if tries == 0 && update < ramp_updates {
+                    let r = update as f64 / ramp_updates as f64;
+                    glide(&from, &goal, r * r * (3.0 - 2.0 * r))
                 } else {
-                    &goal
+                    goal.clone()
                 };
-                if let Err(e) = lp.step(aim) {
-                    fault = Some(e.to_string());
-                    break 'waypoints;
+                lp.set_goal(aim);
+                let tick = match lp.tick(None) {
+                    Ok(t) => t,
+                    Err(e) => {
+                        fault = Some(e.to_string());
+                        break 'waypoints;
+                    }
+                };
+                for g in 0..m {
+                    stimulation_s[g] += tick.u_applied[g] * period_s;
+                    max_du = max_du.max((tick.u_applied[g] - u_prev[g]).abs());
                 }
+                u_prev.copy_from_slice(&tick.u_applied);
                 let w = lp.wrist_m();
                 if time_to_target.is_none() && distance_m(&w, &target_m) <= settings.tolerance_m {
-                    time_to_target = Some(lp.t_s);
+                    time_to_target = Some(lp.t_s());
                 }
-                if lp.update_times_s.len() > updates {
-                    trace.push(TracePoint {
-                        t_s: lp.t_s,
-                        wrist_m: w,
-                        waypoint: k,
-                        error_m: distance_m(&w, &goal.wrist_m),
-                        u: lp.u.clone(),
-                    });
-                }
+                trace.push(TracePoint {
+                    t_s: lp.t_s(),
+                    wrist_m: w,
+                    waypoint: k,
+                    error_m: distance_m(&w, &goal.wrist_m),
+                    u: tick.u_applied,
+                    u_fes: tick.u_fes,
+                    voluntary_share: tick.voluntary_share,
+                    commands: tick.commands,
+                });
             }
             if distance_m(&lp.wrist_m(), &goal.wrist_m) <= settings.tolerance_m
                 || tries >= settings.retries
@@ -248,14 +260,10 @@ pub fn reach_with(
         }
         k += 1;
     }
-    let final_error_m = trace.last().map_or_else(
-        || distance_m(&lp.wrist_m(), &target_m),
-        |p| distance_m(&p.wrist_m, &target_m),
-    );
-    let final_error_m = if fault.is_none() {
-        distance_m(&lp.wrist_m(), &target_m)
-    } else {
-        final_error_m
+    // After a fault the arm's last state means nothing: the last update's wrist counts.
+    let final_error_m = match (&fault, trace.last()) {
+        (Some(_), Some(p)) => distance_m(&p.wrist_m, &target_m),
+        _ => distance_m(&lp.wrist_m(), &target_m),
     };
     let path_rms_error_m = if trace.is_empty() {
         0.0
@@ -272,11 +280,27 @@ pub fn reach_with(
         success: !stopped && fault.is_none() && final_error_m <= settings.tolerance_m,
         fault,
         stopped,
-        duration_s: lp.t_s,
-        stimulation_s: lp.stimulation_s.clone(),
-        max_du: lp.max_du,
+        duration_s: lp.t_s(),
+        stimulation_s,
+        max_du,
         trace,
     })
+}
+
+/// The goal a fraction `w` of the way from `from` to `to`.
+fn glide(from: &Goal, to: &Goal, w: f64) -> Goal {
+    Goal {
+        wrist_m: std::array::from_fn(|i| from.wrist_m[i] + w * (to.wrist_m[i] - from.wrist_m[i])),
+        config_rad: std::array::from_fn(|i| {
+            from.config_rad[i] + w * (to.config_rad[i] - from.config_rad[i])
+        }),
+        q_rad: from
+            .q_rad
+            .iter()
+            .zip(&to.q_rad)
+            .map(|(a, b)| a + w * (b - a))
+            .collect(),
+    }
 }
 
 /// Summary of several reaches (the `control reach --json` object).

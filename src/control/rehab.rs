@@ -6,7 +6,8 @@
 //! Per session: the profile drifts ([`PatientProfile::advance`]); the day's arm is
 //! identified (the full protocol in the first session, [`reidentify`] after); its
 //! feasibility map is built; then each (start, repetition) is reached three ways, with the
-//! patient and their EMG in the loop ([`AssistedPatient`]):
+//! patient and their EMG in the one treatment loop ([`super::treatment`], with
+//! [`super::therapy`]'s intent and electrodes):
 //! - `emg_influenced`: the quasi-static controller on the day's model, stimulating only
 //!   what the patient's own effort lacks;
 //! - `emg_triggered`: a fixed pattern (the first session's model's excitation that holds
@@ -24,7 +25,8 @@ use super::feasibility::{FeasibilityMap, FeasibilitySettings, build_map};
 use super::follower::{FollowerSettings, ReachResult, median, random_starts, reach_with};
 use super::path::PathStart;
 use super::statics::{ArmKnowledge, ControlError, ControllerSettings, StaticController, invalid};
-use super::therapy::{AssistedPatient, EmgSettings, Stimulation};
+use super::therapy::{EmgSettings, HealthyIntent, VirtualEmg};
+use super::treatment::{PatientSide, Stimulation};
 use crate::ident::gp::FitOptions;
 use crate::ident::identify::{self, IdentSettings, Identified};
 use crate::ident::reident::{ReidentSettings, reidentify};
@@ -32,7 +34,7 @@ use crate::model::Model;
 use crate::physio::{PatientProfile, VirtualPatient};
 use crate::sim::Plant;
 use crate::sim::kinematics::distance_m;
-use crate::stim::{ChannelRecruitment, pulse_charge_uc};
+use crate::stim::{ChannelRecruitment, Recruitment, SafetyLimits, StimCommand};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -61,8 +63,10 @@ pub struct RehabSettings {
     pub trigger_threshold: f64,
     pub trigger_ramp_s: f64,
     pub emg: EmgSettings,
-    /// Stimulator calibration of every channel, for the charge.
+    /// Stimulator calibration of every channel.
     pub recruitment: ChannelRecruitment,
+    /// The patient's safety limits (their `channels` is set to the group count).
+    pub limits: SafetyLimits,
 }
 
 impl Default for RehabSettings {
@@ -93,11 +97,20 @@ impl Default for RehabSettings {
             trigger_ramp_s: 0.5,
             emg: EmgSettings::default(),
             recruitment: ChannelRecruitment::default(),
+            limits: SafetyLimits::default(),
         }
     }
 }
 
 impl RehabSettings {
+    /// The patient's limits for `groups` stimulation channels.
+    pub fn patient_limits(&self, groups: usize) -> SafetyLimits {
+        SafetyLimits {
+            channels: groups,
+            ..self.limits
+        }
+    }
+
     /// The target's index in the feasibility map's points (x fastest).
     pub fn target_index(&self) -> usize {
         let [cx, cy, _] = self.map.grid.counts;
@@ -133,6 +146,12 @@ impl RehabSettings {
         }
         self.recruitment
             .validate()
+            .map_err(|e| invalid("recruitment", e.to_string()))?;
+        self.limits
+            .validate()
+            .map_err(|e| invalid("limits", e.to_string()))?;
+        crate::stim::StimulatorEnvelope::default()
+            .check_recruitment(&self.recruitment, &self.limits)
             .map_err(|e| invalid("recruitment", e.to_string()))?;
         self.assist.validate()?;
         self.map.validate()?;
@@ -172,6 +191,10 @@ pub struct Trial {
     /// for the plots: not serialised).
     #[serde(skip)]
     pub trace: Vec<TracePoint>,
+    /// The commands the limiter passed at each update, one per group (written to the
+    /// demo's `commands.csv`, not to the JSON).
+    #[serde(skip)]
+    pub commands: Vec<Vec<StimCommand>>,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -221,6 +244,8 @@ pub struct RehabReport {
     pub target_m: [f64; 3],
     pub starts_m: Vec<[f64; 3]>,
     pub group_names: Vec<String>,
+    /// The patient's limits that every command passed.
+    pub limits: SafetyLimits,
     pub sessions: Vec<SessionReport>,
 }
 
@@ -398,6 +423,7 @@ pub fn run_course(
         target_m: plan.target_m,
         starts_m: plan.starts_m,
         group_names: healthy.group_names.clone(),
+        limits: settings.patient_limits(healthy.ngroups()),
         sessions,
     })
 }
@@ -526,15 +552,19 @@ impl TrialContext<'_> {
             seed: s.emg.seed ^ trial_seed,
             ..s.emg.clone()
         };
-        let mut actuation = AssistedPatient::new(
-            self.arm,
-            patient,
-            self.healthy,
-            self.knowledge,
-            s.assist.clone(),
-            &emg,
-        )?
-        .with_stimulation(stimulation)?;
+        let m = self.knowledge.ngroups();
+        let (sensor, front) = VirtualEmg::new(&emg, m)?;
+        let side = PatientSide {
+            assist: s.assist.clone(),
+            policy: stimulation,
+            emg: Some(front),
+            recruitment: Recruitment::uniform(s.recruitment, m)
+                .map_err(|e| invalid("recruitment", e.to_string()))?,
+            limits: s.patient_limits(m),
+            patient: Some(patient),
+            intent: Box::new(HealthyIntent::new(self.healthy, self.knowledge)?),
+            sensor: Some(Box::new(sensor)),
+        };
         let result = match reach_with(
             self.arm,
             self.knowledge,
@@ -542,7 +572,7 @@ impl TrialContext<'_> {
             start,
             self.target_m,
             &s.follower,
-            Some(&mut actuation),
+            side,
         ) {
             Ok(r) => r,
             // No plan from this start today: a failed trial, not a failed course.
@@ -557,47 +587,33 @@ impl TrialContext<'_> {
                     voluntary_share: 0.0,
                     fault: Some(e.to_string()),
                     trace: Vec::new(),
+                    commands: Vec::new(),
                 };
                 return Ok((trial, Vec::new()));
             }
             Err(e) => return Err(e),
         };
-        let trial = self.trial(start_index, repetition, &result, &actuation);
-        Ok((trial, actuation.applied))
+        let decided = result.trace.iter().map(|p| p.u_fes.clone()).collect();
+        Ok((self.trial(start_index, repetition, result), decided))
     }
 
-    fn trial(
-        &self,
-        start: usize,
-        repetition: usize,
-        r: &ReachResult,
-        actuation: &AssistedPatient<'_>,
-    ) -> Trial {
-        let c = &self.settings.recruitment;
+    fn trial(&self, start: usize, repetition: usize, r: ReachResult) -> Trial {
         let update_s = 1.0 / self.settings.follower.loop_settings.update_hz;
-        // Each update's commands hold for one update period at the channel's rate.
-        let charge_uc: f64 = actuation
-            .applied
+        // Each update's passed commands hold for one update period at their own rate.
+        let charge_uc: f64 = r
+            .trace
             .iter()
-            .flatten()
-            .map(|&u| {
-                // u is in [0, 1] (the policies' outputs), so the width exists.
-                let pw = c.pulse_width_us(0, u.clamp(0.0, 1.0)).unwrap_or(0.0);
-                pulse_charge_uc(c.current_ma, pw) * c.frequency_hz * update_s
-            })
+            .flat_map(|p| &p.commands)
+            .map(|c| c.charge_rate_uc_per_s() * update_s)
             .sum();
-        let share = &actuation.voluntary_share;
+        let n = r.trace.len().max(1) as f64;
         Trial {
             start,
             repetition,
             final_error_m: r.final_error_m,
             success: r.success,
             stimulation_charge_mc: charge_uc * 1e-3,
-            voluntary_share: if share.is_empty() {
-                0.0
-            } else {
-                share.iter().sum::<f64>() / share.len() as f64
-            },
+            voluntary_share: r.trace.iter().map(|p| p.voluntary_share).sum::<f64>() / n,
             fault: r.fault.clone(),
             trace: r
                 .trace
@@ -609,6 +625,7 @@ impl TrialContext<'_> {
                     u_total: p.u.iter().sum(),
                 })
                 .collect(),
+            commands: r.trace.into_iter().map(|p| p.commands).collect(),
         }
     }
 }

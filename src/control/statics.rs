@@ -28,7 +28,7 @@ use super::solver::{ExcitationSolver, SolverError};
 use crate::ident::config::{ConfigAngles, config_angles, load_point_jacobian};
 use crate::ident::gp::TorqueModel;
 use crate::ident::identify::{IdentError, Identified};
-use crate::sim::{Loads, Plant, SimError, Stepper};
+use crate::sim::{Plant, SimError};
 use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
 
@@ -52,6 +52,8 @@ pub enum ControlError {
     InfeasibleStart { start_m: [f64; 3], reason: String },
     #[error("the feasibility map belongs to another identification ({found}, expected {expected})")]
     WrongFeasibilityMap { expected: String, found: String },
+    #[error(transparent)]
+    Treatment(#[from] super::treatment::TreatmentError),
 }
 
 pub(crate) fn invalid(field: impl Into<String>, reason: impl Into<String>) -> ControlError {
@@ -372,6 +374,85 @@ impl<'k> StaticController<'k> {
         goal: &Goal,
         dt_s: f64,
     ) -> Result<Update, ControlError> {
+        let (e, f) = self.desired_torque(plant, q, goal, dt_s);
+        let sol = self
+            .solver
+            .solve(&self.r, &self.tau, self.settings.lambda_nm2, &self.u_max)?;
+        Ok(Update {
+            u: sol.u.iter().copied().collect(),
+            residual_nm: [0, 1, 2, 3].map(|k| sol.residual_nm[k]),
+            wrist_error_m: e,
+            pid_force_n: f,
+            tau_d_nm: [0, 1, 2, 3].map(|k| self.tau[k]),
+        })
+    }
+
+    /// [`Self::update`], and the stimulation that, added to the voluntary excitation
+    /// `u_voluntary` the patient already makes (v = g·û_vol per group), gives τ_d: the
+    /// EMG-influenced layer of §6.3, u_fes = b + δ with the per-group answer b =
+    /// max(u_required − v, 0) ([`super::assist`]) and δ = argmin ‖R̂ δ − (τ_d − R̂ (b +
+    /// v))‖² + λ‖δ‖² over 0 ≤ δ ≤ min(u_max, 1 − v) − b: more stimulation only where the
+    /// voluntary excitation goes beyond u_required and its torque needs countering.
+    ///
+    /// Measured on a service session of the default arm and profile (the streamed EMG
+    /// drives the simulated arm, issue 19), median wrist error, quiet EMG 4.1–4.3 mm:
+    /// b alone leaves a voluntary contraction of a group that the goal does not need
+    /// uncountered (300 ms bursts of 10 % MVC on every channel each second: 15.6 mm); the
+    /// whole solve in torque space, argmin ‖R̂ u − (τ_d − R̂ v)‖², redistributes the
+    /// stimulation over groups the hold was not found with, and a cooperative patient's
+    /// hold ran away (27 mm median, 230 mm after 6 s); b + δ: bursts 12.1 mm,
+    /// cooperative 9.3 mm.
+    pub fn update_with_voluntary(
+        &mut self,
+        plant: &Plant,
+        q: &[f64],
+        goal: &Goal,
+        dt_s: f64,
+        u_voluntary: &[f64],
+    ) -> Result<(Update, Vec<f64>), ControlError> {
+        if u_voluntary.len() != self.u_max.len() {
+            return Err(invalid(
+                "u_voluntary",
+                format!(
+                    "{} values for {} groups",
+                    u_voluntary.len(),
+                    self.u_max.len()
+                ),
+            ));
+        }
+        if let Some(i) = u_voluntary.iter().position(|v| !v.is_finite()) {
+            return Err(invalid(format!("u_voluntary[{i}]"), "is not finite"));
+        }
+        let plain = self.update(plant, q, goal, dt_s)?;
+        // The per-group answer first, then only what it leaves: the torque of the
+        // voluntary excitation beyond u_required, countered by more stimulation.
+        let mut base = vec![0.0; plain.u.len()];
+        let mut tau = self.tau.clone();
+        let mut room = self.u_max.clone();
+        for (g, &v) in u_voluntary.iter().enumerate() {
+            let v = v.clamp(0.0, 1.0);
+            base[g] = (plain.u[g] - v).max(0.0);
+            for k in 0..4 {
+                tau[k] -= self.r[(k, g)] * (base[g] + v);
+            }
+            room[g] = (room[g].min(1.0 - v) - base[g]).max(0.0);
+        }
+        let sol = self
+            .solver
+            .solve(&self.r, &tau, self.settings.lambda_nm2, &room)?;
+        let u_fes = base.iter().zip(sol.u.iter()).map(|(b, d)| b + d).collect();
+        Ok((plain, u_fes))
+    }
+
+    /// τ_d into `self.tau` and R̂ at the goal into `self.r`; the wrist error (m) and the
+    /// PID force (N).
+    fn desired_torque(
+        &mut self,
+        plant: &Plant,
+        q: &[f64],
+        goal: &Goal,
+        dt_s: f64,
+    ) -> (f64, [f64; 3]) {
         let wrist = plant.wrist_position(q);
         let e = [0, 1, 2].map(|i| goal.wrist_m[i] - wrist[i]);
         let f = self
@@ -398,16 +479,7 @@ impl<'k> StaticController<'k> {
                 self.r[(k, g)] = r[k];
             }
         }
-        let sol = self
-            .solver
-            .solve(&self.r, &self.tau, self.settings.lambda_nm2, &self.u_max)?;
-        Ok(Update {
-            u: sol.u.iter().copied().collect(),
-            residual_nm: [0, 1, 2, 3].map(|k| sol.residual_nm[k]),
-            wrist_error_m: (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt(),
-            pid_force_n: f,
-            tau_d_nm: [0, 1, 2, 3].map(|k| self.tau[k]),
-        })
+        ((e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt(), f)
     }
 }
 
@@ -470,186 +542,6 @@ impl LoopSettings {
                 return Err(invalid(field, "must be finite and ≥ 0"));
             }
         }
-        Ok(())
-    }
-}
-
-/// What stands between the controller and the plant's muscles: a patient with their own
-/// drive and impairments, and a layer that decides the stimulation from the controller's
-/// requirement ([`super::therapy`]). Without one the plant gets the controller's
-/// excitation as it is (a paralysed, unimpaired arm).
-pub trait Actuation {
-    /// At each control update: the stimulated group excitations for the controller's
-    /// required ones.
-    fn on_update(
-        &mut self,
-        t_s: f64,
-        q: &[f64],
-        goal: &Goal,
-        u_required: &[f64],
-    ) -> Result<Vec<f64>, ControlError>;
-
-    /// Each plant step: the plant's element excitations (`out`) for the stimulated
-    /// ones, with the stepper's state before the step.
-    fn excite(
-        &mut self,
-        stepper: &Stepper,
-        u_stim_elements: &[f64],
-        out: &mut [f64],
-    ) -> Result<(), ControlError>;
-}
-
-/// A borrowed actuation, so that a caller keeps its patient (and what it recorded) after
-/// the loop that drove it.
-impl<A: Actuation + ?Sized> Actuation for &mut A {
-    fn on_update(
-        &mut self,
-        t_s: f64,
-        q: &[f64],
-        goal: &Goal,
-        u_required: &[f64],
-    ) -> Result<Vec<f64>, ControlError> {
-        (**self).on_update(t_s, q, goal, u_required)
-    }
-
-    fn excite(
-        &mut self,
-        stepper: &Stepper,
-        u_stim_elements: &[f64],
-        out: &mut [f64],
-    ) -> Result<(), ControlError> {
-        (**self).excite(stepper, u_stim_elements, out)
-    }
-}
-
-/// Plant and controller stepped together: stimulation recomputed at `update_hz` and held
-/// in between, the auxiliary hand force during the first steps, and the stimulation
-/// bookkeeping of the metrics (∫u dt, the largest change per update).
-pub struct ClosedLoop<'p, 'k> {
-    pub plant: &'p Plant,
-    pub controller: StaticController<'k>,
-    pub stepper: Stepper,
-    pub settings: LoopSettings,
-    /// Time since the start (s).
-    pub t_s: f64,
-    steps: usize,
-    next_update_s: f64,
-    last_update_s: Option<f64>,
-    /// Group excitations in force.
-    pub u: Vec<f64>,
-    u_elements: Vec<f64>,
-    aux_integral: [f64; 3],
-    aux_goal_m: Option<[f64; 3]>,
-    /// ∫u dt per group (s).
-    pub stimulation_s: Vec<f64>,
-    /// Largest |Δu| of any group at one update.
-    pub max_du: f64,
-    /// Times of the updates so far (s).
-    pub update_times_s: Vec<f64>,
-    /// The latest update.
-    pub last: Option<Update>,
-    /// The patient between stimulation and plant, if any.
-    pub actuation: Option<Box<dyn Actuation + 'k>>,
-    u_plant: Vec<f64>,
-}
-
-impl<'p, 'k> ClosedLoop<'p, 'k> {
-    pub fn new(
-        plant: &'p Plant,
-        controller: StaticController<'k>,
-        x0: Vec<f64>,
-        settings: LoopSettings,
-    ) -> Result<ClosedLoop<'p, 'k>, ControlError> {
-        settings.validate()?;
-        let m = controller.knowledge().ngroups();
-        let stepper = Stepper::new(plant, x0, settings.h_s)?;
-        Ok(ClosedLoop {
-            plant,
-            controller,
-            stepper,
-            settings,
-            t_s: 0.0,
-            steps: 0,
-            next_update_s: 0.0,
-            last_update_s: None,
-            u: vec![0.0; m],
-            u_elements: vec![0.0; plant.nmus()],
-            aux_integral: [0.0; 3],
-            aux_goal_m: None,
-            stimulation_s: vec![0.0; m],
-            max_du: 0.0,
-            update_times_s: Vec::new(),
-            last: None,
-            actuation: None,
-            u_plant: vec![0.0; plant.nmus()],
-        })
-    }
-
-    pub fn q(&self) -> &[f64] {
-        &self.stepper.x[..self.plant.ndof()]
-    }
-
-    pub fn wrist_m(&self) -> [f64; 3] {
-        self.plant.wrist_position(self.q())
-    }
-
-    /// Advance one plant step toward `goal`, updating the stimulation when it is due.
-    pub fn step(&mut self, goal: &Goal) -> Result<(), ControlError> {
-        let h = self.settings.h_s;
-        // Half a step of slack, so that a period that is a whole number of steps is kept
-        // exactly despite round-off in t.
-        if self.t_s + 0.5 * h >= self.next_update_s {
-            let dt = self.last_update_s.map_or(0.0, |t| self.t_s - t);
-            let q = self.stepper.x[..self.plant.ndof()].to_vec();
-            let up = self.controller.update(self.plant, &q, goal, dt)?;
-            let applied = match self.actuation.as_mut() {
-                Some(a) => {
-                    let u = a.on_update(self.t_s, &q, goal, &up.u)?;
-                    if u.len() != self.u.len() {
-                        return Err(invalid(
-                            "actuation",
-                            format!("{} excitations for {} groups", u.len(), self.u.len()),
-                        ));
-                    }
-                    u
-                }
-                None => up.u.clone(),
-            };
-            for (old, new) in self.u.iter().zip(&applied) {
-                self.max_du = self.max_du.max((new - old).abs());
-            }
-            self.u.copy_from_slice(&applied);
-            self.controller
-                .knowledge()
-                .element_excitations(&self.u, &mut self.u_elements);
-            self.update_times_s.push(self.t_s);
-            self.last_update_s = Some(self.t_s);
-            self.next_update_s += 1.0 / self.settings.update_hz;
-            self.last = Some(up);
-        }
-        let mut loads = Loads::default();
-        if self.steps < self.settings.aux_steps {
-            let aim = *self.aux_goal_m.get_or_insert(goal.wrist_m);
-            let w = self.wrist_m();
-            for i in 0..3 {
-                let e = aim[i] - w[i];
-                self.aux_integral[i] += e * h;
-                loads.hand_force_n[i] = self.settings.aux_kp_n_per_m * e
-                    + self.settings.aux_ki_n_per_ms * self.aux_integral[i];
-            }
-        }
-        match self.actuation.as_mut() {
-            Some(a) => {
-                a.excite(&self.stepper, &self.u_elements, &mut self.u_plant)?;
-                self.stepper.step(self.plant, &self.u_plant, &loads)?;
-            }
-            None => self.stepper.step(self.plant, &self.u_elements, &loads)?,
-        }
-        for (s, u) in self.stimulation_s.iter_mut().zip(&self.u) {
-            *s += u * h;
-        }
-        self.steps += 1;
-        self.t_s = self.steps as f64 * h;
         Ok(())
     }
 }

@@ -220,19 +220,33 @@ impl TargetRecord {
     }
 }
 
-struct Pi {
-    integral: [f64; 3],
+/// The wrist PI force of Table 5.2, F = Kp·e + Ki·∫e dt with e = goal − wrist: the
+/// identification's robot, and the loop's stabilising hand force during the first steps
+/// after the arm is placed (§6.1), which uses the same law and gains.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WristPi {
+    pub kp_n_per_m: f64,
+    pub ki_n_per_ms: f64,
+    /// ∫e dt (m·s).
+    pub integral_m_s: [f64; 3],
 }
 
-impl Pi {
-    fn force(&mut self, s: &ProtocolSettings, goal: &[f64; 3], wrist: &[f64; 3]) -> [f64; 3] {
-        let mut f = [0.0; 3];
-        for i in 0..3 {
-            let e = goal[i] - wrist[i];
-            self.integral[i] += e * s.h_s;
-            f[i] = s.kp_n_per_m * e + s.ki_n_per_ms * self.integral[i];
+impl WristPi {
+    pub fn new(kp_n_per_m: f64, ki_n_per_ms: f64) -> WristPi {
+        WristPi {
+            kp_n_per_m,
+            ki_n_per_ms,
+            integral_m_s: [0.0; 3],
         }
-        f
+    }
+
+    /// The hand force for one step of `h_s` (N).
+    pub fn force(&mut self, goal_m: &[f64; 3], wrist_m: &[f64; 3], h_s: f64) -> [f64; 3] {
+        std::array::from_fn(|i| {
+            let e = goal_m[i] - wrist_m[i];
+            self.integral_m_s[i] += e * h_s;
+            self.kp_n_per_m * e + self.ki_n_per_ms * self.integral_m_s[i]
+        })
     }
 }
 
@@ -240,7 +254,7 @@ impl Pi {
 fn hold_phase(
     plant: &Plant,
     stepper: &mut Stepper,
-    pi: &mut Pi,
+    pi: &mut WristPi,
     s: &ProtocolSettings,
     goal: &[f64; 3],
     u: &[f64],
@@ -282,7 +296,7 @@ fn hold_phase(
         } else {
             *goal
         };
-        let f = pi.force(s, &aim, &wrist);
+        let f = pi.force(&aim, &wrist, s.h_s);
         loads.hand_force_n = f;
         for (now, target) in u_now.iter_mut().zip(u) {
             // Rises are rate-limited, falls immediate.
@@ -415,7 +429,7 @@ pub fn run_target(
     s: &ProtocolSettings,
 ) -> TargetRecord {
     let m = plant.nmus();
-    let mut pi = Pi { integral: [0.0; 3] };
+    let mut pi = WristPi::new(s.kp_n_per_m, s.ki_n_per_ms);
     let passive = Stepper::new(plant, x_eq.to_vec(), s.h_s).and_then(|mut stepper| {
         let zeros = vec![0.0; m];
         let hold = hold_phase(
@@ -447,12 +461,15 @@ pub fn run_target(
             };
         }
     };
-    let integral = pi.integral;
+    let integral = pi.integral_m_s;
     let active = groups
         .iter()
         .map(|g| {
             let mut stepper = base.clone();
-            let mut pi = Pi { integral };
+            let mut pi = WristPi {
+                integral_m_s: integral,
+                ..WristPi::new(s.kp_n_per_m, s.ki_n_per_ms)
+            };
             let mut u = vec![0.0; m];
             for &e in g {
                 u[e] = 1.0;

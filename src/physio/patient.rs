@@ -83,6 +83,11 @@ impl VirtualPatient {
         Ok(plant)
     }
 
+    /// Voluntary capacity of element `element` (0 for an element the model lacks).
+    pub fn capacity(&self, element: usize) -> f64 {
+        self.elements.get(element).map_or(0.0, |g| g.capacity)
+    }
+
     /// Fitness μ of every element (1 = rested).
     pub fn fitness(&self) -> &[f64] {
         &self.fitness

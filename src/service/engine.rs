@@ -1,41 +1,35 @@
-//! One session's control engine: the synchronous work of a streamed control tick, with no
-//! I/O and no clock (the actor measures latency around it).
+//! One session's control engine: an adapter around the one [`TreatmentLoop`] (issue 19)
+//! that checks frames, cuts them into control updates, maps the loop's faults to errors
+//! and keeps what survives a restart. No I/O and no clock: the actor measures latency
+//! around it and persists what it returns.
 //!
-//! Per 30 Hz update (thesis §6.1–§6.3):
-//!
-//! 1. The EMG samples since the last update go through the session's [`EmgProcessor`]
-//!    (blanking at the pulses the device reports, band-pass, comb, envelope, MVC
-//!    normalisation); the last envelope value of each channel is its voluntary
-//!    excitation û_vol, and each stimulation group takes the largest û_vol of the EMG
-//!    channels recorded from it.
-//! 2. The static controller ([`StaticController`]) computes the excitation u_required
-//!    that holds the goal, from the measured joint angles when the device sends them
-//!    (a real patient in the loop; the simulator then runs beside as a shadow) or from
-//!    the simulator's.
-//! 3. [`emg_influence`], the EMG-influenced layer ([`crate::control::assist`]), turns
-//!    u_required and û_vol into the stimulation u_fes = clamp(u_required − g·û_vol, 0,
-//!    u_max) and the voluntary share.
-//! 4. [`Recruitment`] maps u_fes to pulse widths and the [`SafetyLimiter`] passes them:
-//!    the commands sent out are the limiter's.
-//! 5. The simulator (the patient's arm that day: the model with the profile's
-//!    strengths) advances one update period under the excitation the limited commands
-//!    deliver, through the session's [`VirtualPatient`] when the patient has a profile
-//!    (reflexes, fatigue; their own intent is zero, since the service does not know the
-//!    task's healthy command).
+//! Per 30 Hz update the loop does the tick of ARCHITECTURE.md: the EMG since the last
+//! update through the processor (û_vol per group), the static controller's u_required
+//! (from the measured joint angles when the device sends them, the simulator then running
+//! beside as a shadow, else from the simulator's), the EMG-influenced layer, recruitment,
+//! the patient's [`SafetyLimiter`](crate::stim::SafetyLimiter), then one update period of
+//! the simulator through the session's [`VirtualPatient`] when the patient has a profile.
+//! Without measured kinematics the simulator is the patient, and its voluntary effort is
+//! the streamed EMG ([`EmgIntent`]): the effort the assist layer credits is the effort
+//! the arm makes.
 //!
 //! Every input is checked before any state changes, so a rejected frame leaves the
-//! session as it was. A non-finite simulator state faults the engine: stimulation stops
-//! and every later request gets the fault.
+//! session as it was. A fault (a non-finite state, the arm far out of range) stops
+//! stimulation and every later request gets it.
 
-use crate::control::assist::{AssistSettings, assist};
-use crate::control::{ArmKnowledge, ControlError, ControllerSettings, Goal, StaticController};
-use crate::emg::{EmgProcessor, MvcCalibration, ProcessorConfig, Pulse};
+use crate::control::assist::AssistSettings;
+use crate::control::treatment::{
+    EmgFrontEnd, EmgIntent, LoopState, Measured, PatientSide, Stimulation, TreatmentError,
+    TreatmentLoop, TreatmentParts,
+};
+use crate::control::{ArmKnowledge, ControllerSettings, Goal, LoopSettings};
+use crate::emg::{MvcCalibration, ProcessorConfig, Pulse};
 use crate::ident::config::config_angles;
 use crate::ident::identify::Identified;
 use crate::physio::{PatientProfile, VirtualPatient};
+use crate::sim::Plant;
 use crate::sim::kinematics::distance_m;
-use crate::sim::{Loads, Plant, Stepper};
-use crate::stim::{Recruitment, SafetyLimiter, SafetyLimits, StimCommand};
+use crate::stim::{Recruitment, SafetyLimits, StimCommand};
 use serde::{Deserialize, Serialize};
 
 /// Why an engine call was refused or failed.
@@ -56,6 +50,16 @@ fn invalid(field: impl Into<String>, reason: impl Into<String>) -> EngineError {
     EngineError::Invalid {
         field: field.into(),
         reason: reason.into(),
+    }
+}
+
+impl From<TreatmentError> for EngineError {
+    fn from(e: TreatmentError) -> Self {
+        match e {
+            TreatmentError::Invalid { field, reason } => EngineError::Invalid { field, reason },
+            TreatmentError::Precondition(why) => EngineError::Precondition(why),
+            TreatmentError::Faulted(why) => EngineError::Faulted(why),
+        }
     }
 }
 
@@ -187,32 +191,16 @@ pub struct EmgBlock {
     pub measured_q_rad: Option<Vec<f64>>,
 }
 
-/// The EMG-influenced layer (thesis §6.3; [`crate::control::assist`]): u_fes =
-/// clamp(u_required − g·û_vol, 0, u_max) into `u_fes`, and the voluntary share
-/// Σ min(g·û_vol, u_required) / Σ u_required (0 when nothing is required).
-pub fn emg_influence(
-    settings: &AssistSettings,
-    u_required: &[f64],
-    u_vol: &[f64],
-    u_max: &[f64],
-    u_fes: &mut [f64],
-) -> Result<f64, ControlError> {
-    let a = assist(settings, u_required, u_vol, u_max)?;
-    if a.u_fes.len() != u_fes.len() {
-        return Err(ControlError::Invalid {
-            field: "u_fes".into(),
-            reason: format!("{} values for {} groups", u_fes.len(), a.u_fes.len()),
-        });
-    }
-    u_fes.copy_from_slice(&a.u_fes);
-    Ok(a.voluntary_share)
-}
+/// The most EMG one frame (gRPC) or batch (REST) may carry (s). A device sends 1/30 s
+/// per frame; the slew limit acts per control update, so a frame of many seconds would
+/// ramp a channel from 0 to its maximum in one call and its replies would arrive as a
+/// burst. 250 ms is 7.5 updates at 30 Hz.
+pub const MAX_FRAME_S: f64 = 0.25;
 
-/// A DoF this far past its range is a posture no joint allows (2 s pushes of 200 to
-/// 2000 N on the default arm left its pronation at −64 rad and its elbow at 15 rad): the
-/// simulation means nothing there, so the session faults, stimulation off, rather than
-/// go on controlling it.
-const STATE_RANGE_MARGIN_RAD: f64 = std::f64::consts::FRAC_PI_2;
+/// The most samples per channel in one frame at `fs_hz`.
+pub fn max_frame_samples(fs_hz: f64) -> usize {
+    (MAX_FRAME_S * fs_hz).ceil() as usize
+}
 
 /// Length of the hold that checks a candidate goal (s), and the largest settled error
 /// (the mean over its last second) accepted (m).
@@ -240,7 +228,7 @@ pub struct GoalChoice {
 /// [`GOAL_TOLERANCE_M`], else the best held. Not every identification posture can be held
 /// by the static controller on its models (the feasibility map of `tests/it/control.rs`
 /// holds a fifth of its grid); on a 27-target identification of the default arm the
-/// posture nearest the centre settles 70 mm off (the same in `ClosedLoop`), the third
+/// posture nearest the centre settles 70 mm off, the third
 /// nearest within 3 mm.
 pub fn choose_goal(
     plant: &Plant,
@@ -286,16 +274,11 @@ pub fn choose_goal(
     let mut best: Option<(f64, &[f64])> = None;
     for (k, s) in usable.iter().enumerate() {
         let goal = goal_of(&s.q_rad);
-        let mut trial = Engine::build(
-            plant,
-            spec,
-            Some((knowledge, goal, s.q_rad.clone())),
-            None,
-            x_rest,
-        )?;
+        let mut trial = Engine::build(plant, spec, Some(knowledge), None, x_rest)?;
+        trial.hold(goal, &s.q_rad)?;
         let mut errors = Vec::with_capacity(updates);
         for _ in 0..updates {
-            match trial.update(None, None) {
+            match trial.update() {
                 Ok(u) => errors.push(u.wrist_error_norm_m),
                 Err(EngineError::Faulted(_)) => break,
                 Err(e) => return Err(e),
@@ -338,37 +321,95 @@ fn check_groups(knowledge: &ArmKnowledge, spec: &EngineSpec) -> Result<(), Engin
     Ok(())
 }
 
+/// The plant elements of each of the spec's stimulation groups.
+fn group_elements(plant: &Plant, spec: &EngineSpec) -> Vec<Vec<usize>> {
+    spec.groups
+        .iter()
+        .map(|g| {
+            crate::ident::identify::stim_groups(plant.model(), std::slice::from_ref(g))
+                .ok()
+                .and_then(|v| v.into_iter().next())
+                .map(|sg| {
+                    sg.elements
+                        .iter()
+                        .flat_map(|e| plant.model().select_muscles(e))
+                        .collect()
+                })
+                .unwrap_or_default()
+        })
+        .collect()
+}
+
+/// The session's side of the loop: streamed EMG as the patient's effort, the patient's
+/// recruitment and limits, their virtual patient (with the saved fatigue) if they have a
+/// profile.
+fn patient_side(
+    plant: &Plant,
+    spec: &EngineSpec,
+    fitness: &[f64],
+) -> Result<PatientSide<'static>, EngineError> {
+    let patient = match &spec.profile {
+        Some(profile) => {
+            let mut p = VirtualPatient::new(plant.model(), profile, spec.h_s)
+                .map_err(|e| invalid("profile", e.to_string()))?;
+            // A saved fitness that does not fit the patient leaves them rested.
+            if !fitness.is_empty() {
+                p.restore_fitness(fitness).ok();
+            }
+            Some(p)
+        }
+        None => None,
+    };
+    let mvc = MvcCalibration::new(spec.emg.mvc_envelope_mv.clone())
+        .map_err(|e| invalid("emg.mvc_envelope_mv", e.to_string()))?;
+    let channel_groups = spec
+        .emg
+        .channel_groups
+        .iter()
+        .map(|g| {
+            g.as_ref()
+                .and_then(|g| spec.groups.iter().position(|n| n == g))
+        })
+        .collect();
+    Ok(PatientSide {
+        assist: spec.assist.clone(),
+        policy: Stimulation::EmgInfluenced,
+        emg: Some(EmgFrontEnd {
+            fs_hz: spec.emg.fs_hz,
+            channel_groups,
+            processor: spec.processor.clone(),
+            mvc,
+        }),
+        recruitment: spec.recruitment.clone(),
+        limits: spec.limits,
+        patient,
+        intent: Box::new(EmgIntent),
+        sensor: None,
+    })
+}
+
+/// What an engine hands over when the session's model changes: the loop's state (the
+/// simulator, the patient, the EMG pipeline, the limiter with its history, the goal) and
+/// the frame counters.
+pub struct EngineCarry {
+    state: LoopState,
+    samples: u64,
+    placed: bool,
+    goal_choice: Option<GoalChoice>,
+}
+
 /// The session's engine, borrowing the patient's arm and the active model's knowledge.
 pub struct Engine<'a> {
     plant: &'a Plant,
     spec: &'a EngineSpec,
-    controller: Option<(StaticController<'a>, Goal)>,
-    stepper: Stepper,
-    state: EngineState,
-    aux_left: usize,
-    aux_goal_m: [f64; 3],
-    aux_integral: [f64; 3],
-    processor: EmgProcessor,
-    emg_group: Vec<Option<usize>>,
-    u_vol: Vec<f64>,
-    limiter: SafetyLimiter,
-    u_applied: Vec<f64>,
-    u_elements: Vec<f64>,
-    group_elements: Vec<Vec<usize>>,
-    /// Per-group ceilings of u_fes (the controller's).
-    u_max: Vec<f64>,
-    /// The virtual patient between the stimulation and the plant, if there is one; their
-    /// intended excitation (zero: the service does not know the task's intent) and the
-    /// plant's excitation.
-    patient: Option<VirtualPatient>,
-    intent: Vec<f64>,
-    u_plant: Vec<f64>,
+    lp: TreatmentLoop<'a>,
+    /// EMG frames consumed since the session began.
+    samples: u64,
+    /// Whether the arm has been put at the goal posture.
+    placed: bool,
     goal_choice: Option<GoalChoice>,
-    fault: Option<String>,
-    // Work buffers.
     chunk: Vec<f64>,
-    chunk_out: Vec<f64>,
-    u_fes: Vec<f64>,
+    chunk_pulses: Vec<Pulse>,
 }
 
 impl<'a> Engine<'a> {
@@ -382,40 +423,70 @@ impl<'a> Engine<'a> {
         state: Option<EngineState>,
         x_rest: &[f64],
     ) -> Result<Engine<'a>, EngineError> {
-        let goal = match model {
-            Some((knowledge, id)) => {
-                check_groups(knowledge, spec)?;
-                let c = choose_goal(plant, spec, knowledge, id, x_rest)?;
-                Some((knowledge, c))
-            }
-            None => None,
-        };
-        let choice = goal.as_ref().map(|(_, c)| c.clone());
-        let mut engine = Engine::build(
-            plant,
-            spec,
-            goal.map(|(k, c)| (k, c.goal, c.q_rad)),
-            state,
-            x_rest,
-        )?;
-        engine.goal_choice = choice;
+        let mut engine = Engine::build(plant, spec, model.map(|(k, _)| k), state, x_rest)?;
+        if let Some((knowledge, id)) = model {
+            engine.choose(knowledge, id, x_rest)?;
+        }
         Ok(engine)
     }
 
-    /// How the goal was chosen, if there is one.
-    pub fn goal_choice(&self) -> Option<&GoalChoice> {
-        self.goal_choice.as_ref()
+    /// The same session under a new model version (a re-identification finished): the
+    /// loop's state carries over, limiter history and goal included, so no command jumps
+    /// by more than the slew. A session that had no goal yet gets [`choose_goal`]'s.
+    pub fn with_model(
+        plant: &'a Plant,
+        spec: &'a EngineSpec,
+        knowledge: &'a ArmKnowledge,
+        id: &Identified,
+        carry: EngineCarry,
+        x_rest: &[f64],
+    ) -> Result<Engine<'a>, EngineError> {
+        check_groups(knowledge, spec)?;
+        let had_goal = carry.goal_choice.is_some();
+        let lp = TreatmentLoop::resume(plant, knowledge, carry.state, Box::new(EmgIntent))?;
+        let mut engine = Engine {
+            plant,
+            spec,
+            lp,
+            samples: carry.samples,
+            placed: carry.placed,
+            goal_choice: carry.goal_choice,
+            chunk: Vec::new(),
+            chunk_pulses: Vec::new(),
+        };
+        if !had_goal {
+            engine.choose(knowledge, id, x_rest)?;
+        }
+        Ok(engine)
     }
 
-    /// An engine holding `goal` (with the joint angles `q` it is placed at) with
-    /// `knowledge`, or none.
+    /// The one treatment loop this engine adapts (the seam a test holds the service,
+    /// the demo and `bench control` to).
+    pub fn treatment_loop(&self) -> &TreatmentLoop<'a> {
+        &self.lp
+    }
+
+    /// Hand the state over for [`Self::with_model`].
+    pub fn into_carry(self) -> EngineCarry {
+        EngineCarry {
+            state: self.lp.into_state(),
+            samples: self.samples,
+            placed: self.placed,
+            goal_choice: self.goal_choice,
+        }
+    }
+
+    /// The loop with `knowledge`'s controller (or none), from `state` or at rest.
     fn build(
         plant: &'a Plant,
         spec: &'a EngineSpec,
-        goal: Option<(&'a ArmKnowledge, Goal, Vec<f64>)>,
+        knowledge: Option<&'a ArmKnowledge>,
         state: Option<EngineState>,
         x_rest: &[f64],
     ) -> Result<Engine<'a>, EngineError> {
+        if let Some(k) = knowledge {
+            check_groups(k, spec)?;
+        }
         let mut state = state.unwrap_or(EngineState {
             x: x_rest.to_vec(),
             t_s: 0.0,
@@ -425,172 +496,129 @@ impl<'a> Engine<'a> {
             placed: false,
             fitness: Vec::new(),
         });
-        let patient = match &spec.profile {
-            Some(profile) => {
-                let mut p = VirtualPatient::new(plant.model(), profile, spec.h_s)
-                    .map_err(|e| invalid("profile", e.to_string()))?;
-                // A saved fitness that does not fit the patient leaves them rested.
-                if !state.fitness.is_empty() {
-                    p.restore_fitness(&state.fitness).ok();
-                }
-                Some(p)
-            }
-            None => None,
-        };
         if plant.check_state(&state.x, "state.x").is_err() {
             state.x = x_rest.to_vec();
             state.placed = false;
         }
-        let mut aux_left = 0;
-        let controller = match goal {
-            Some((knowledge, goal, q)) => {
-                check_groups(knowledge, spec)?;
-                if !state.placed {
-                    state.x = plant.state_at(&q, true);
-                    state.placed = true;
-                    aux_left = spec.aux_steps;
-                }
-                let ctl = StaticController::new(knowledge, spec.controller.clone())
-                    .map_err(|e| invalid("controller", e.to_string()))?;
-                Some((ctl, goal))
-            }
-            None => None,
-        };
-        let stepper = Stepper::new(plant, state.x.clone(), spec.h_s)
-            .map_err(|e| EngineError::Faulted(e.to_string()))?;
-        let mvc = MvcCalibration::new(spec.emg.mvc_envelope_mv.clone())
-            .map_err(|e| invalid("emg.mvc_envelope_mv", e.to_string()))?;
-        let processor = EmgProcessor::new(spec.processor.clone(), spec.emg.fs_hz, &mvc)
-            .map_err(|e| invalid("emg", e.to_string()))?;
-        let emg_group = spec
-            .emg
-            .channel_groups
-            .iter()
-            .map(|g| {
-                g.as_ref()
-                    .and_then(|g| spec.groups.iter().position(|n| n == g))
-            })
-            .collect();
-        let limiter =
-            SafetyLimiter::new(spec.limits).map_err(|e| invalid("safety_limits", e.to_string()))?;
-        let group_elements = spec
-            .groups
-            .iter()
-            .map(|g| {
-                crate::ident::identify::stim_groups(plant.model(), std::slice::from_ref(g))
-                    .ok()
-                    .and_then(|v| v.into_iter().next())
-                    .map(|sg| {
-                        sg.elements
-                            .iter()
-                            .flat_map(|e| plant.model().select_muscles(e))
-                            .collect()
-                    })
-                    .unwrap_or_default()
-            })
-            .collect();
-        let ng = spec.groups.len();
-        spec.assist
-            .validate()
-            .map_err(|_| invalid("assist_gain", "must be in [0, 2]"))?;
-        let u_max = if spec.controller.u_max.len() == ng {
-            spec.controller.u_max.clone()
-        } else {
-            vec![1.0; ng]
-        };
-        let aux_goal_m = controller
-            .as_ref()
-            .map_or([0.0; 3], |(_, g): &(StaticController, Goal)| g.wrist_m);
+        let side = patient_side(plant, spec, &state.fitness)?;
+        let mut lp = TreatmentLoop::new(TreatmentParts {
+            plant,
+            knowledge,
+            group_elements: group_elements(plant, spec),
+            loop_settings: LoopSettings {
+                h_s: spec.h_s,
+                update_hz: spec.update_hz,
+                aux_steps: spec.aux_steps,
+                ..LoopSettings::default()
+            },
+            controller: spec.controller.clone(),
+            side,
+            x0: state.x.clone(),
+        })?;
+        lp.restore_clock(state.t_s, state.steps, state.updates);
         Ok(Engine {
             plant,
             spec,
-            controller,
-            stepper,
-            state,
-            aux_left,
-            aux_goal_m,
-            aux_integral: [0.0; 3],
-            processor,
-            emg_group,
-            u_vol: vec![0.0; ng],
-            limiter,
-            u_applied: vec![0.0; ng],
-            u_elements: vec![0.0; plant.nmus()],
-            group_elements,
-            u_max,
-            patient,
-            intent: vec![0.0; plant.nmus()],
-            u_plant: vec![0.0; plant.nmus()],
+            lp,
+            samples: state.samples,
+            placed: state.placed,
             goal_choice: None,
-            fault: None,
             chunk: Vec::new(),
-            chunk_out: Vec::new(),
-            u_fes: vec![0.0; ng],
+            chunk_pulses: Vec::new(),
         })
+    }
+
+    /// Choose the goal and hold it.
+    fn choose(
+        &mut self,
+        knowledge: &ArmKnowledge,
+        id: &Identified,
+        x_rest: &[f64],
+    ) -> Result<(), EngineError> {
+        let c = choose_goal(self.plant, self.spec, knowledge, id, x_rest)?;
+        self.hold(c.goal.clone(), &c.q_rad)?;
+        self.goal_choice = Some(c);
+        Ok(())
+    }
+
+    /// Hold `goal`; an arm not yet placed is put at rest at `q_rad` first, with the
+    /// stabilising force of §6.1.
+    fn hold(&mut self, goal: Goal, q_rad: &[f64]) -> Result<(), EngineError> {
+        if !self.placed {
+            self.lp.place_at(q_rad)?;
+            self.placed = true;
+        }
+        self.lp.set_goal(goal);
+        Ok(())
+    }
+
+    /// How the goal was chosen, if there is one.
+    pub fn goal_choice(&self) -> Option<&GoalChoice> {
+        self.goal_choice.as_ref()
     }
 
     pub fn state(&self) -> EngineState {
         EngineState {
-            x: self.stepper.x.clone(),
+            x: self.lp.x().to_vec(),
+            t_s: self.lp.t_s(),
+            steps: self.lp.steps(),
+            updates: self.lp.updates(),
+            samples: self.samples,
+            placed: self.placed,
             fitness: self
-                .patient
-                .as_ref()
+                .lp
+                .patient()
                 .map_or_else(Vec::new, |p| p.fitness().to_vec()),
-            ..self.state.clone()
         }
     }
 
     pub fn fault(&self) -> Option<&str> {
-        self.fault.as_deref()
+        self.lp.fault()
     }
 
     pub fn has_model(&self) -> bool {
-        self.controller.is_some()
+        self.lp.has_controller()
     }
 
     pub fn wrist_m(&self) -> [f64; 3] {
-        self.plant
-            .wrist_position(&self.stepper.x[..self.plant.ndof()])
+        self.lp.wrist_m()
     }
 
     pub fn q_rad(&self) -> &[f64] {
-        &self.stepper.x[..self.plant.ndof()]
+        self.lp.q_rad()
     }
 
     pub fn u_applied(&self) -> &[f64] {
-        &self.u_applied
+        self.lp.u_applied()
     }
 
     pub fn t_s(&self) -> f64 {
-        self.state.t_s
+        self.lp.t_s()
     }
 
     pub fn updates(&self) -> u64 {
-        self.state.updates
+        self.lp.updates()
     }
 
-    fn check_fault(&self) -> Result<(), EngineError> {
-        match &self.fault {
-            Some(f) => Err(EngineError::Faulted(f.clone())),
-            None => Ok(()),
-        }
+    /// New safety limits and recruitment from the next update on (a clinician's change
+    /// while the session is open; [`TreatmentLoop::set_limits`]). On error nothing changes.
+    pub fn set_limits(
+        &mut self,
+        limits: SafetyLimits,
+        recruitment: Recruitment,
+    ) -> Result<(), EngineError> {
+        Ok(self.lp.set_limits(limits, recruitment)?)
     }
 
-    /// Mark the engine faulted: stimulation off at once.
-    fn set_fault(&mut self, why: String) -> EngineError {
-        self.limiter.stop(self.state.t_s);
-        self.u_applied.fill(0.0);
-        self.u_elements.fill(0.0);
-        self.fault = Some(why.clone());
-        EngineError::Faulted(why)
+    /// The limits in force.
+    pub fn limits(&self) -> &SafetyLimits {
+        self.lp.limits()
     }
 
     /// Stimulation to zero at once (a stall, a disconnect, a drain, a close): every
     /// channel off through the limiter's stop. Returns the commands.
     pub fn stop(&mut self) -> Vec<StimCommand> {
-        self.u_applied.fill(0.0);
-        self.u_elements.fill(0.0);
-        self.limiter.stop(self.state.t_s)
+        self.lp.stop()
     }
 
     /// Validate a block; returns its frame count.
@@ -617,8 +645,16 @@ impl<'a> Engine<'a> {
                 ));
             }
         }
-        if frames > 100_000 {
-            return Err(invalid("channels", "more than 100000 samples in one frame"));
+        let most = max_frame_samples(self.spec.emg.fs_hz);
+        if frames > most {
+            return Err(invalid(
+                "channels",
+                format!(
+                    "{frames} samples per channel in one frame: at most {most} \
+                     ({MAX_FRAME_S} s at {} Hz)",
+                    self.spec.emg.fs_hz
+                ),
+            ));
         }
         for (i, p) in block.pulses.iter().enumerate() {
             if p.channel >= n {
@@ -658,8 +694,10 @@ impl<'a> Engine<'a> {
 
     /// Feed a block of EMG; returns the control updates it completed.
     pub fn emg(&mut self, block: &EmgBlock) -> Result<Vec<ControlUpdate>, EngineError> {
-        self.check_fault()?;
-        if self.controller.is_none() {
+        if let Some(f) = self.lp.fault() {
+            return Err(EngineError::Faulted(f.to_string()));
+        }
+        if !self.lp.has_controller() {
             return Err(EngineError::Precondition(
                 "the session has no model version yet: identification has not finished".into(),
             ));
@@ -669,243 +707,86 @@ impl<'a> Engine<'a> {
         let mut pulses = block.pulses.clone();
         pulses.sort_by_key(|p| p.frame);
         let samples_per_update = self.spec.emg.fs_hz / self.spec.update_hz;
+        let measured_wrist = block
+            .measured_wrist_m
+            .as_deref()
+            .map(|w| [w[0], w[1], w[2]]);
+        let measured = block
+            .measured_q_rad
+            .as_deref()
+            .zip(measured_wrist)
+            .map(|(q_rad, wrist_m)| Measured { q_rad, wrist_m });
         let mut out = Vec::new();
         let mut start = 0;
         while start < frames {
             // The sample count at which the next update is due.
-            let due = ((self.state.updates + 1) as f64 * samples_per_update).round() as u64;
-            let need = due.saturating_sub(self.state.samples).max(1) as usize;
+            let due = ((self.lp.updates() + 1) as f64 * samples_per_update).round() as u64;
+            let need = due.saturating_sub(self.samples).max(1) as usize;
             let end = (start + need).min(frames);
-            let len = end - start;
             self.chunk.clear();
             for i in start..end {
                 for c in 0..n {
                     self.chunk.push(block.samples[c][i]);
                 }
             }
-            self.chunk_out.resize(self.chunk.len(), 0.0);
-            let chunk_pulses: Vec<Pulse> = pulses
-                .iter()
-                .filter(|p| p.frame >= start && p.frame < end)
-                .map(|p| Pulse {
-                    channel: p.channel,
-                    frame: p.frame - start,
-                })
-                .collect();
-            self.processor
-                .process(&self.chunk, &chunk_pulses, &mut self.chunk_out)
-                .map_err(|e| invalid("channels", e.to_string()))?;
-            self.u_vol.fill(0.0);
-            if len > 0 {
-                let last = &self.chunk_out[(len - 1) * n..len * n];
-                for (c, g) in self.emg_group.iter().enumerate() {
-                    if let Some(g) = g {
-                        self.u_vol[*g] = self.u_vol[*g].max(last[c].clamp(0.0, 1.0));
-                    }
-                }
-            }
-            self.state.samples += len as u64;
+            self.chunk_pulses.clear();
+            self.chunk_pulses.extend(
+                pulses
+                    .iter()
+                    .filter(|p| p.frame >= start && p.frame < end)
+                    .map(|p| Pulse {
+                        channel: p.channel,
+                        frame: p.frame - start,
+                    }),
+            );
+            self.lp.feed_emg(&self.chunk, &self.chunk_pulses)?;
+            self.samples += (end - start) as u64;
             start = end;
-            if self.state.samples >= due {
-                let up = self.update(
-                    block.measured_q_rad.as_deref(),
-                    block.measured_wrist_m.as_deref(),
-                )?;
-                out.push(up);
+            if self.samples >= due {
+                let tick = self.lp.tick(measured)?;
+                let wrist = self.lp.wrist_m();
+                out.push(ControlUpdate {
+                    update_index: tick.update_index,
+                    t_s: tick.t_s,
+                    commands: tick.commands,
+                    u_applied: tick.u_applied,
+                    wrist_m: wrist,
+                    wrist_error_m: tick.wrist_error_m,
+                    wrist_error_norm_m: tick.wrist_error_norm_m,
+                    voluntary_share: tick.voluntary_share,
+                    shadow_divergence_m: measured_wrist.map(|w| distance_m(&wrist, &w)),
+                });
             }
         }
         Ok(out)
     }
 
-    /// One control update at the current state, then one update period of the simulator.
-    fn update(
-        &mut self,
-        measured_q: Option<&[f64]>,
-        measured_wrist: Option<&[f64]>,
-    ) -> Result<ControlUpdate, EngineError> {
-        let Some((ctl, goal)) = self.controller.as_mut() else {
-            return Err(EngineError::Precondition("no model version".into()));
-        };
-        let goal = goal.clone();
-        let dt = 1.0 / self.spec.update_hz;
-        let q_sim = self.stepper.x[..self.plant.ndof()].to_vec();
-        let q_fb = measured_q.unwrap_or(&q_sim);
-        let up = match ctl.update(self.plant, q_fb, &goal, dt) {
-            Ok(u) => u,
-            Err(ControlError::Solver(e)) => return Err(self.set_fault(e.to_string())),
-            Err(e) => return Err(self.set_fault(e.to_string())),
-        };
-        let voluntary_share = match emg_influence(
-            &self.spec.assist,
-            &up.u,
-            &self.u_vol,
-            &self.u_max,
-            &mut self.u_fes,
-        ) {
-            Ok(v) => v,
-            Err(e) => return Err(self.set_fault(format!("the EMG-influenced layer: {e}"))),
-        };
-        let t = self.state.t_s;
-        let commands = self.apply(t)?;
-        let wrist_fb = match measured_wrist {
-            Some(w) => [w[0], w[1], w[2]],
-            None => self.plant.wrist_position(q_fb),
-        };
-        let e = [0, 1, 2].map(|i| goal.wrist_m[i] - wrist_fb[i]);
-        self.advance_to(t + dt, [0.0; 3])?;
-        let index = self.state.updates;
-        self.state.updates += 1;
-        let wrist = self.wrist_m();
+    /// One control update with no new EMG (the goal check's holds).
+    fn update(&mut self) -> Result<ControlUpdate, EngineError> {
+        let tick = self.lp.tick(None)?;
         Ok(ControlUpdate {
-            update_index: index,
-            t_s: t,
-            commands,
-            u_applied: self.u_applied.clone(),
-            wrist_m: wrist,
-            wrist_error_m: e,
-            wrist_error_norm_m: (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt(),
-            voluntary_share,
-            shadow_divergence_m: measured_wrist.map(|_| distance_m(&wrist, &wrist_fb)),
+            update_index: tick.update_index,
+            t_s: tick.t_s,
+            commands: tick.commands,
+            u_applied: tick.u_applied,
+            wrist_m: self.lp.wrist_m(),
+            wrist_error_m: tick.wrist_error_m,
+            wrist_error_norm_m: tick.wrist_error_norm_m,
+            voluntary_share: tick.voluntary_share,
+            shadow_divergence_m: None,
         })
     }
 
-    /// Pass `u_fes` through recruitment and the limiter; set the applied excitation to
-    /// what the passed commands deliver.
-    fn apply(&mut self, t_s: f64) -> Result<Vec<StimCommand>, EngineError> {
-        for u in self.u_fes.iter_mut() {
-            *u = if u.is_finite() {
-                u.clamp(0.0, 1.0)
-            } else {
-                0.0
-            };
-        }
-        let requested = self
-            .spec
-            .recruitment
-            .commands(&self.u_fes, t_s)
-            .map_err(|e| self.set_fault(format!("recruitment: {e}")))?;
-        let passed = self
-            .limiter
-            .limit_all(&requested)
-            .map_err(|e| self.set_fault(format!("safety limiter: {e}")))?;
-        let cal = self.spec.recruitment.channels();
-        let mut commands = Vec::with_capacity(passed.len());
-        for (g, p) in passed.iter().enumerate() {
-            let c = p.command;
-            let r = &cal[g];
-            // The excitation the passed pulse width recruits (the inverse of Recruitment).
-            self.u_applied[g] = if c.is_off() || c.pulse_width_us < r.threshold_pulse_width_us {
-                0.0
-            } else {
-                ((c.pulse_width_us - r.threshold_pulse_width_us)
-                    / (r.saturation_pulse_width_us - r.threshold_pulse_width_us))
-                    .clamp(0.0, 1.0)
-            };
-            commands.push(c);
-        }
-        self.u_elements.fill(0.0);
-        for (elements, &u) in self.group_elements.iter().zip(&self.u_applied) {
-            for &e in elements {
-                if let Some(o) = self.u_elements.get_mut(e) {
-                    *o = o.max(u);
-                }
-            }
-        }
-        Ok(commands)
-    }
-
-    /// Step the simulator until `t_end`, with `hand_force_n` added to the auxiliary force.
-    fn advance_to(&mut self, t_end: f64, hand_force_n: [f64; 3]) -> Result<(), EngineError> {
-        let h = self.spec.h_s;
-        while self.state.t_s + 0.5 * h < t_end {
-            self.step_once(hand_force_n)?;
-        }
-        Ok(())
-    }
-
-    fn step_once(&mut self, hand_force_n: [f64; 3]) -> Result<(), EngineError> {
-        let h = self.spec.h_s;
-        let mut loads = Loads {
-            hand_force_n,
-            ..Loads::default()
-        };
-        if self.aux_left > 0 {
-            let w = self.wrist_m();
-            for i in 0..3 {
-                let e = self.aux_goal_m[i] - w[i];
-                self.aux_integral[i] += e * h;
-                loads.hand_force_n[i] += 2000.0 * e + 100.0 * self.aux_integral[i];
-            }
-            self.aux_left -= 1;
-        }
-        // The stimulated excitation reaches the plant through the patient, if there is
-        // one (reflexes, fatigue: `VirtualPatient::step`, as `control::therapy` does).
-        let stepped = match self.patient.as_mut() {
-            Some(p) => {
-                let sdot = &self.stepper.xdot[self.plant.layout().s()];
-                match p.step(&self.intent, &self.u_elements, sdot, &mut self.u_plant) {
-                    Ok(()) => self.stepper.step(self.plant, &self.u_plant, &loads),
-                    Err(e) => return Err(self.set_fault(format!("the virtual patient: {e}"))),
-                }
-            }
-            None => self.stepper.step(self.plant, &self.u_elements, &loads),
-        };
-        if let Err(e) = stepped {
-            return Err(self.set_fault(e.to_string()));
-        }
-        if let Some(i) = self.stepper.x.iter().position(|v| !v.is_finite()) {
-            let name = self.plant.state_name(i);
-            return Err(self.set_fault(format!("the state `{name}` became non-finite")));
-        }
-        let n = self.plant.ndof();
-        if let Some(why) = self
-            .plant
-            .dof_outside_range(&self.stepper.x[..n], STATE_RANGE_MARGIN_RAD)
-        {
-            return Err(self.set_fault(format!("the arm left the model: {why}")));
-        }
-        self.state.steps += 1;
-        self.state.t_s = self.state.steps as f64 * h;
-        Ok(())
-    }
-
     /// Advance `steps` simulator steps with the group excitations `u` (through
-    /// recruitment and the limiter, as one update) and a hand force.
+    /// recruitment and the limiter, as one update) and a hand force; the commands that
+    /// the limiter passed for `u` (none without `u`), for the stimulation log.
     pub fn step(
         &mut self,
         steps: usize,
         u: Option<&[f64]>,
         hand_force_n: [f64; 3],
-    ) -> Result<(), EngineError> {
-        self.check_fault()?;
-        if steps == 0 || steps > 100_000 {
-            return Err(invalid("steps", "must be in [1, 100000]"));
-        }
-        if hand_force_n.iter().any(|v| !v.is_finite()) {
-            return Err(invalid("hand_force_n", "needs 3 finite values (N)"));
-        }
-        if let Some(u) = u {
-            let ng = self.spec.groups.len();
-            if u.len() != ng {
-                return Err(invalid(
-                    "excitation",
-                    format!("{} values for {ng} stimulation groups", u.len()),
-                ));
-            }
-            if let Some(i) = u.iter().position(|v| !(0.0..=1.0).contains(v)) {
-                return Err(invalid(
-                    format!("excitation[{i}]"),
-                    format!("{} is not in [0, 1]", u[i]),
-                ));
-            }
-            self.u_fes.copy_from_slice(u);
-            let t = self.state.t_s;
-            self.apply(t)?;
-        }
-        for _ in 0..steps {
-            self.step_once(hand_force_n)?;
-        }
-        Ok(())
+    ) -> Result<Vec<StimCommand>, EngineError> {
+        Ok(self.lp.manual(steps, u, hand_force_n)?)
     }
 }
 
@@ -914,29 +795,8 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_emg_layer_stimulates_what_the_voluntary_drive_lacks() {
-        let mut out = [0.0; 3];
-        let full = AssistSettings::default();
-        let s = emg_influence(
-            &full,
-            &[0.5, 0.0, 0.5],
-            &[0.25, 0.9, 1.0],
-            &[1.0; 3],
-            &mut out,
-        )
-        .unwrap();
-        assert_eq!(out, [0.25, 0.0, 0.0]);
-        assert!((s - 0.75).abs() < 1e-12);
-        let plain = AssistSettings { gain: 0.0 };
-        let s = emg_influence(
-            &plain,
-            &[0.5, 0.0, 0.5],
-            &[0.25, 0.9, 1.0],
-            &[1.0, 1.0, 0.4],
-            &mut out,
-        )
-        .unwrap();
-        assert_eq!((out, s), ([0.5, 0.0, 0.4], 0.0));
-        assert!(emg_influence(&full, &[0.5], &[0.1, 0.2], &[1.0], &mut out[..1]).is_err());
+    fn a_frame_holds_at_most_a_quarter_second() {
+        assert_eq!(max_frame_samples(2000.0), 500);
+        assert_eq!(max_frame_samples(1000.0), 250);
     }
 }

@@ -69,6 +69,8 @@ pub struct Metrics {
     pub frames_rejected: AtomicU64,
     pub stalls: AtomicU64,
     pub faults: AtomicU64,
+    /// Faults that could not be written to the store.
+    pub fault_writes_failed: AtomicU64,
 }
 
 impl Metrics {
@@ -197,6 +199,12 @@ impl Metrics {
             "fesarm_session_faults_total",
             "Sessions faulted by their simulator.",
             self.faults.load(Ordering::Relaxed),
+        );
+        counter(
+            &mut out,
+            "fesarm_session_fault_writes_failed_total",
+            "Session faults that could not be written to the store.",
+            self.fault_writes_failed.load(Ordering::Relaxed),
         );
         counter(
             &mut out,

@@ -17,7 +17,7 @@ use crate::ident::identify::{Identified, stim_groups};
 use crate::model::Model;
 use crate::physio::{PatientProfile, PhysioError, VirtualPatient};
 use crate::sim::Plant;
-use crate::stim::{ChannelRecruitment, Recruitment};
+use crate::stim::{ChannelRecruitment, Recruitment, StimulatorEnvelope};
 use crate::store::{PatientRow, SessionRow, Store, StoreError, now_rfc3339};
 use auth::{Caller, Role};
 use engine::{EmgSetup, EngineError, EngineSpec, EngineState};
@@ -118,6 +118,9 @@ fn check_name(field: &str, s: &str) -> Result<(), ApiError> {
 pub struct ServiceOptions {
     /// Threads of the identification pool (default: all cores but one, at least one).
     pub ident_threads: usize,
+    /// What the deployment's stimulator can deliver: every patient's limits and
+    /// recruitment must lie inside it (default: a Hasomed RehaStim 2).
+    pub envelope: StimulatorEnvelope,
 }
 
 impl Default for ServiceOptions {
@@ -125,6 +128,7 @@ impl Default for ServiceOptions {
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         ServiceOptions {
             ident_threads: cores.saturating_sub(1).max(1),
+            envelope: StimulatorEnvelope::default(),
         }
     }
 }
@@ -137,6 +141,7 @@ pub struct Service {
     pub store: Store,
     pub metrics: Arc<metrics::Metrics>,
     sessions: Mutex<HashMap<String, Arc<SessionHandle>>>,
+    envelope: StimulatorEnvelope,
     arms: Mutex<HashMap<String, Arc<ArmPlant>>>,
     /// Strength-scaled arms of the sessions' patients, by model and strengths (shared by
     /// the sessions and jobs that use them, dropped with the last).
@@ -191,34 +196,54 @@ fn patient_dto(p: &PatientRow) -> Result<Patient, ApiError> {
     })
 }
 
-fn check_limits(limits: &PatientLimits, groups: usize) -> Result<(), ApiError> {
-    limits.for_channels(groups).validate().map_err(|e| {
-        let field = match &e {
-            crate::stim::StimError::Invalid { field, .. } => {
-                field.replace("limits.", "safety_limits.")
-            }
-            _ => "safety_limits".into(),
-        };
-        ApiError::invalid(field, e.to_string())
-    })
+/// A limit error's field, under the API's name for it.
+fn stim_field(e: &crate::stim::StimError, from: &str, to: &str, whole: &str) -> String {
+    match e {
+        crate::stim::StimError::Invalid { field, .. } if field.starts_with(from) => {
+            field.replacen(from, to, 1)
+        }
+        _ => whole.to_string(),
+    }
 }
 
-fn check_recruitment(r: &[ChannelRecruitment], groups: usize) -> Result<(), ApiError> {
+/// The patient's limits: valid, and inside the stimulator's envelope (issue 19).
+fn check_limits(
+    limits: &PatientLimits,
+    groups: usize,
+    envelope: &StimulatorEnvelope,
+) -> Result<(), ApiError> {
+    envelope
+        .check_limits(&limits.for_channels(groups))
+        .map_err(|e| {
+            ApiError::invalid(
+                stim_field(&e, "limits.", "safety_limits.", "safety_limits"),
+                e.to_string(),
+            )
+        })
+}
+
+/// Each channel's recruitment: valid, inside the envelope and within the patient's own
+/// limits (a current or rate the limiter would clamp is refused, not clamped later).
+fn check_recruitment(
+    r: &[ChannelRecruitment],
+    groups: usize,
+    envelope: &StimulatorEnvelope,
+    limits: &PatientLimits,
+) -> Result<(), ApiError> {
     if r.len() != groups {
         return Err(ApiError::invalid(
             "recruitment",
             format!("{} calibrations for {groups} stimulation groups", r.len()),
         ));
     }
+    let limits = limits.for_channels(groups);
     for (i, c) in r.iter().enumerate() {
-        c.validate().map_err(|e| {
-            let field = match &e {
-                crate::stim::StimError::Invalid { field, .. } => {
-                    field.replace("recruitment.", &format!("recruitment[{i}]."))
-                }
-                _ => format!("recruitment[{i}]"),
-            };
-            ApiError::invalid(field, e.to_string())
+        envelope.check_recruitment(c, &limits).map_err(|e| {
+            let whole = format!("recruitment[{i}]");
+            ApiError::invalid(
+                stim_field(&e, "recruitment.", &format!("{whole}."), &whole),
+                e.to_string(),
+            )
         })?;
     }
     Ok(())
@@ -278,6 +303,7 @@ impl Service {
             store,
             metrics: Arc::new(metrics::Metrics::default()),
             sessions: Mutex::new(HashMap::new()),
+            envelope: options.envelope,
             arms: Mutex::new(HashMap::new()),
             day_arms: Mutex::new(HashMap::new()),
             shutdown,
@@ -291,7 +317,7 @@ impl Service {
             tracing::warn!(job = %j, "identification job interrupted by a restart: failed");
         }
         for row in service.store.open_sessions().await? {
-            if row.status != "ready" {
+            if row.status != "ready" && row.status != "faulted" {
                 continue;
             }
             if let Err(e) = service.clone().revive(&row).await {
@@ -634,11 +660,11 @@ impl Service {
             return Err(ApiError::invalid("stim_groups", "at most 32 groups"));
         }
         let limits = req.safety_limits.unwrap_or_default();
-        check_limits(&limits, groups.len())?;
+        check_limits(&limits, groups.len(), &self.envelope)?;
         let recruitment = req
             .recruitment
             .unwrap_or_else(|| vec![ChannelRecruitment::default(); groups.len()]);
-        check_recruitment(&recruitment, groups.len())?;
+        check_recruitment(&recruitment, groups.len(), &self.envelope, &limits)?;
         let emg = req.emg.unwrap_or_else(|| EmgSetup::default_for(&groups));
         emg.validate(&groups)?;
         let profile_json = match &req.profile {
@@ -700,11 +726,12 @@ impl Service {
         if let Some(n) = &req.name {
             check_name("name", n)?;
         }
-        if let Some(l) = &req.safety_limits {
-            check_limits(l, s.groups.len())?;
-        }
-        if let Some(r) = &req.recruitment {
-            check_recruitment(r, s.groups.len())?;
+        let stimulation_changed = req.safety_limits.is_some() || req.recruitment.is_some();
+        let limits = req.safety_limits.unwrap_or(s.limits);
+        let recruitment = req.recruitment.clone().unwrap_or(s.recruitment.clone());
+        if stimulation_changed {
+            check_limits(&limits, s.groups.len(), &self.envelope)?;
+            check_recruitment(&recruitment, s.groups.len(), &self.envelope, &limits)?;
         }
         if let Some(e) = &req.emg {
             e.validate(&s.groups)?;
@@ -722,19 +749,108 @@ impl Service {
         if let Some(p) = profile_json {
             row.profile_json = Some(p);
         }
-        if let Some(l) = req.safety_limits {
-            row.safety_limits_json = serde_json::to_string(&l).unwrap_or_default();
-        }
-        if let Some(r) = req.recruitment {
-            row.recruitment_json = serde_json::to_string(&r).unwrap_or_default();
-        }
+        row.safety_limits_json = serde_json::to_string(&limits).unwrap_or_default();
+        row.recruitment_json = serde_json::to_string(&recruitment).unwrap_or_default();
         if let Some(e) = req.emg {
             row.emg_json = serde_json::to_string(&e).unwrap_or_default();
         }
-        self.store.update_patient(&row).await?;
-        self.audit(caller, "patient.update", id, serde_json::json!({}))
-            .await;
+        // The open sessions first: the PATCH returns only once every one of them obeys
+        // the new limits, or fails with nothing changed.
+        let live = if stimulation_changed {
+            let old = (s.limits, s.recruitment.clone());
+            let new = (limits, recruitment.clone());
+            self.set_live_limits(id, s.groups.len(), old, new).await?
+        } else {
+            Vec::new()
+        };
+        if let Err(e) = self.store.update_patient(&row).await {
+            self.revert_live_limits(&live, s.groups.len(), s.limits, &s.recruitment)
+                .await;
+            return Err(e.into());
+        }
+        let detail = if stimulation_changed {
+            serde_json::json!({
+                "safety_limits": { "old": s.limits, "new": limits },
+                "recruitment": { "old": s.recruitment, "new": recruitment },
+                "open_sessions_updated": live.iter().map(|h| h.id.clone()).collect::<Vec<_>>(),
+            })
+        } else {
+            serde_json::json!({})
+        };
+        self.audit(caller, "patient.update", id, detail).await;
         self.get_patient(caller, id).await
+    }
+
+    /// The open sessions of patient `patient_id`.
+    fn live_sessions_of(&self, patient_id: &str) -> Vec<Arc<SessionHandle>> {
+        self.sessions
+            .lock()
+            .map(|m| {
+                m.values()
+                    .filter(|h| h.patient_id == patient_id)
+                    .cloned()
+                    .collect()
+            })
+            .unwrap_or_default()
+    }
+
+    /// New limits and recruitment into every open session of the patient; on any
+    /// refusal the sessions already changed get `old` back and the error is returned.
+    async fn set_live_limits(
+        &self,
+        patient_id: &str,
+        groups: usize,
+        old: (PatientLimits, Vec<ChannelRecruitment>),
+        new: (PatientLimits, Vec<ChannelRecruitment>),
+    ) -> Result<Vec<Arc<SessionHandle>>, ApiError> {
+        let recruitment =
+            Recruitment::new(new.1).map_err(|e| ApiError::invalid("recruitment", e.to_string()))?;
+        let limits = new.0.for_channels(groups);
+        let mut done = Vec::new();
+        for h in self.live_sessions_of(patient_id) {
+            let r = self
+                .ask(&h, |reply| Msg::SetLimits {
+                    limits,
+                    recruitment: recruitment.clone(),
+                    reply,
+                })
+                .await
+                .and_then(|r| r.map_err(ApiError::from));
+            match r {
+                Ok(()) => done.push(h),
+                // A session whose thread has ended stimulates no more.
+                Err(ApiError::Unavailable(_)) => {}
+                Err(e) => {
+                    self.revert_live_limits(&done, groups, old.0, &old.1).await;
+                    return Err(e);
+                }
+            }
+        }
+        Ok(done)
+    }
+
+    async fn revert_live_limits(
+        &self,
+        sessions: &[Arc<SessionHandle>],
+        groups: usize,
+        limits: PatientLimits,
+        recruitment: &[ChannelRecruitment],
+    ) {
+        let Ok(recruitment) = Recruitment::new(recruitment.to_vec()) else {
+            return;
+        };
+        for h in sessions {
+            let r = self
+                .ask(h, |reply| Msg::SetLimits {
+                    limits: limits.for_channels(groups),
+                    recruitment: recruitment.clone(),
+                    reply,
+                })
+                .await;
+            if !matches!(r, Ok(Ok(()))) {
+                tracing::error!(session = %h.id, "restoring the limits of an open session failed");
+            }
+        }
     }
 
     pub async fn archive_patient(&self, caller: &Caller, id: &str) -> Result<(), ApiError> {
@@ -759,6 +875,23 @@ impl Service {
     }
 
     // ---- sessions ----
+
+    /// A patient stored under a wider envelope (another deployment, an earlier
+    /// configuration) may not be treated here until a clinician brings the limits
+    /// inside this stimulator's range: 409 naming the field, nothing clamped.
+    fn check_fits_envelope(&self, p: &PatientRow) -> Result<(), ApiError> {
+        let s = decode_patient(p)?;
+        check_limits(&s.limits, s.groups.len(), &self.envelope)
+            .and_then(|()| {
+                check_recruitment(&s.recruitment, s.groups.len(), &self.envelope, &s.limits)
+            })
+            .map_err(|e| {
+                ApiError::Precondition(format!(
+                    "the patient's stored settings do not fit this deployment's stimulator \
+                     ({e}); PATCH the patient first"
+                ))
+            })
+    }
 
     fn spec_for(&self, p: &PatientRow, cfg: &SessionConfig) -> Result<EngineSpec, ApiError> {
         let s = decode_patient(p)?;
@@ -814,13 +947,19 @@ impl Service {
             .state_json
             .as_deref()
             .and_then(|s| serde_json::from_str(s).ok());
+        // A session that faulted stays faulted across restarts: it stimulates no more.
+        let fault = (row.status == "faulted").then(|| {
+            row.fault
+                .clone()
+                .unwrap_or_else(|| "the session faulted before the restart".into())
+        });
         let tx = session::spawn(ActorInit {
             session_id: row.id.clone(),
             arm,
             spec: spec.clone(),
             model,
             state,
-            fault: None,
+            fault,
             store: self.store.clone(),
             metrics: self.metrics.clone(),
             runtime: tokio::runtime::Handle::current(),
@@ -889,6 +1028,7 @@ impl Service {
         };
         // Check the settings build an engine before anything is stored.
         self.spec_for(&patient, &cfg)?;
+        self.check_fits_envelope(&patient)?;
         let (status, model) = if identify {
             ("identifying", None)
         } else {
@@ -1109,6 +1249,11 @@ impl Service {
     ) -> Result<StateSummary, ApiError> {
         Self::require_staff(caller)?;
         let h = self.live_session(caller, id).await?;
+        if h.streaming.load(Ordering::SeqCst) {
+            return Err(ApiError::Precondition(
+                "an EMG stream is open on this session: manual steps would bypass it; end the stream first".into(),
+            ));
+        }
         let s = self
             .ask(&h, |reply| Msg::Step {
                 steps: req.steps,

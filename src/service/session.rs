@@ -6,14 +6,17 @@
 //! steps), so it never runs on the async runtime: each session's thread does it, and
 //! sessions tick in parallel on the cores the OS gives them. The engine borrows the
 //! patient's arm and the active model's knowledge, which live on the thread's stack; a
-//! new model version rebuilds the engine there, keeping the simulator's state.
+//! new model version rebuilds the engine there from the old one's loop state (simulator,
+//! patient, limiter history, goal: [`Engine::with_model`]).
 
-use super::engine::{ControlUpdate, EmgBlock, Engine, EngineError, EngineSpec, EngineState};
+use super::engine::{
+    ControlUpdate, EmgBlock, Engine, EngineCarry, EngineError, EngineSpec, EngineState,
+};
 use super::metrics::Metrics;
 use crate::control::ArmKnowledge;
 use crate::ident::identify::Identified;
 use crate::sim::Plant;
-use crate::stim::StimCommand;
+use crate::stim::{Recruitment, SafetyLimits, StimCommand};
 use crate::store::{LogRecord, StimulationRow, Store, TelemetryRow};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -93,6 +96,13 @@ pub enum Msg {
         version_id: String,
         ident: Arc<Identified>,
     },
+    /// A clinician changed the patient's limits or recruitment: in force from the next
+    /// update on.
+    SetLimits {
+        limits: SafetyLimits,
+        recruitment: Recruitment,
+        reply: oneshot::Sender<Result<(), EngineError>>,
+    },
     /// Stop, save and end the thread.
     Close {
         reply: oneshot::Sender<EngineState>,
@@ -171,15 +181,32 @@ fn log_stimulation(init: &ActorInit, t_s: f64, reason: &str, commands: &[StimCom
     }));
 }
 
+/// Attempts at writing a fault before the session answers again.
+const FAULT_WRITE_ATTEMPTS: usize = 3;
+
+/// Mark the session faulted in the store before the actor answers anything else (issue
+/// 19): a fault that is not on disk could be forgotten by a restart. The actor's thread
+/// is not a runtime thread, so it can wait for the write.
 fn record_fault(init: &ActorInit, why: &str) {
     tracing::error!(session = %init.session_id, fault = %why, "session faulted: stimulation stopped");
     init.metrics.faults.fetch_add(1, Ordering::Relaxed);
-    let store = init.store.clone();
-    let id = init.session_id.clone();
-    let why = why.to_string();
-    init.runtime.spawn(async move {
-        let _ = store.set_session_status(&id, "faulted", Some(&why)).await;
-    });
+    for attempt in 1..=FAULT_WRITE_ATTEMPTS {
+        let written = init.runtime.block_on(init.store.set_session_status(
+            &init.session_id,
+            "faulted",
+            Some(why),
+        ));
+        match written {
+            Ok(()) => return,
+            Err(e) => {
+                tracing::error!(session = %init.session_id, attempt, error = %e, "writing the session's fault failed");
+                std::thread::sleep(std::time::Duration::from_millis(50 * attempt as u64));
+            }
+        }
+    }
+    init.metrics
+        .fault_writes_failed
+        .fetch_add(1, Ordering::Relaxed);
 }
 
 fn summary(engine: &Engine) -> LiveSummary {
@@ -200,6 +227,7 @@ fn run(mut init: ActorInit, mut rx: mpsc::Receiver<Msg>) {
     let mut state = init.state.take();
     let mut model = init.model.take();
     let mut pending_fault = init.fault.take();
+    let mut carry: Option<EngineCarry> = None;
     'rebuild: loop {
         let knowledge = match &model {
             Some((_, id)) => match ArmKnowledge::new(id, &arm.plant) {
@@ -214,7 +242,14 @@ fn run(mut init: ActorInit, mut rx: mpsc::Receiver<Msg>) {
         let pair = knowledge
             .as_ref()
             .zip(model.as_ref().map(|(_, id)| id.as_ref()));
-        let mut engine = match Engine::new(&arm.plant, &spec, pair, state.take(), &arm.x_rest) {
+        let built = match (carry.take(), pair) {
+            // A new model version mid-session: the loop goes on under it.
+            (Some(c), Some((k, id))) => {
+                Engine::with_model(&arm.plant, &spec, k, id, c, &arm.x_rest)
+            }
+            (_, pair) => Engine::new(&arm.plant, &spec, pair, state.take(), &arm.x_rest),
+        };
+        let mut engine = match built {
             Ok(e) => e,
             Err(e) => {
                 pending_fault.get_or_insert(e.to_string());
@@ -306,8 +341,10 @@ fn run(mut init: ActorInit, mut rx: mpsc::Receiver<Msg>) {
                             log_stimulation(&init, engine.t_s(), "fault", &engine.stop());
                             record_fault(&init, f);
                         }
-                    } else if r.is_ok() && u.is_some() {
-                        log_stimulation(&init, engine.t_s(), "step", &[]);
+                    } else if let Ok(commands) = &r {
+                        if !commands.is_empty() {
+                            log_stimulation(&init, engine.t_s(), "step", commands);
+                        }
                     }
                     save_state(&init, &engine.state());
                     let _ = reply.send(r.map(|_| summary(&engine)));
@@ -315,12 +352,24 @@ fn run(mut init: ActorInit, mut rx: mpsc::Receiver<Msg>) {
                 Msg::Summary { reply } => {
                     let _ = reply.send(summary(&engine));
                 }
+                Msg::SetLimits {
+                    limits,
+                    recruitment,
+                    reply,
+                } => {
+                    let r = engine.set_limits(limits, recruitment);
+                    if r.is_ok() {
+                        tracing::info!(session = %init.session_id, ?limits, "safety limits changed in the open session");
+                        log_stimulation(&init, engine.t_s(), "limits", &[]);
+                    }
+                    let _ = reply.send(r);
+                }
                 Msg::SetModel { version_id, ident } => {
                     if faulted {
                         continue;
                     }
                     tracing::info!(session = %init.session_id, model_version = %version_id, "model version in force");
-                    state = Some(engine.state());
+                    carry = Some(engine.into_carry());
                     model = Some((version_id, ident));
                     continue 'rebuild;
                 }
@@ -368,6 +417,10 @@ fn serve_faulted(mut rx: mpsc::Receiver<Msg>, fault: String) {
                 let _ = reply.send(empty.clone());
             }
             Msg::SetModel { .. } => {}
+            Msg::SetLimits { reply, .. } => {
+                // Nothing stimulates here: any limit holds.
+                let _ = reply.send(Ok(()));
+            }
             Msg::Close { reply } => {
                 let _ = reply.send(EngineState {
                     x: Vec::new(),

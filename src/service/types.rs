@@ -46,7 +46,7 @@ pub struct ApiKey {
 }
 
 /// Safety limits of a patient; `channels` is the number of stimulation groups.
-#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PatientLimits {
     pub max_current_ma: f64,

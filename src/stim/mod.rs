@@ -11,6 +11,8 @@
 //!   electrodes: below a threshold pulse width no motor unit fires, above a saturation
 //!   width recruitment no longer grows; Riener, Quintern & Schmidt 1996; Durfee &
 //!   MacLean 1989). u = 0 is off.
+//! * [`envelope`]: [`StimulatorEnvelope`], the deployment's device range (default a
+//!   RehaStim 2), inside which every patient's limits and recruitment must lie.
 //! * [`safety`]: [`SafetyLimiter`] enforces [`SafetyLimits`] (largest current, largest pulse
 //!   width, largest change of pulse width per update, the allowed pulse rates) on every
 //!   command; nothing reaches a stimulator without passing it, and it never passes a
@@ -22,10 +24,12 @@
 //! use 1–300 µs at 10–40 Hz.
 
 pub mod command;
+pub mod envelope;
 pub mod recruitment;
 pub mod safety;
 
 pub use command::{StimCommand, pulse_charge_uc};
+pub use envelope::StimulatorEnvelope;
 pub use recruitment::{ChannelRecruitment, Recruitment};
 pub use safety::{Clamped, LimitedCommand, SafetyLimiter, SafetyLimits};
 

@@ -78,6 +78,25 @@ impl ChannelRecruitment {
     }
 }
 
+impl ChannelRecruitment {
+    /// The inverse of [`Self::pulse_width_us`]: the excitation a command delivers on this
+    /// channel. Off, or a width under threshold, recruits nothing; a width past
+    /// saturation recruits no more than saturation. A current below the calibrated one
+    /// (a lowered limit) recruits proportionally less: over the linear range the
+    /// recruited fraction scales with the charge per pulse (Grill & Mortimer 1996's
+    /// strength–duration relation, linearised).
+    pub fn excitation(&self, command: &StimCommand) -> f64 {
+        if command.is_off() || command.pulse_width_us < self.threshold_pulse_width_us {
+            return 0.0;
+        }
+        let by_width = ((command.pulse_width_us - self.threshold_pulse_width_us)
+            / (self.saturation_pulse_width_us - self.threshold_pulse_width_us))
+            .clamp(0.0, 1.0);
+        let by_current = (command.current_ma / self.current_ma).clamp(0.0, 1.0);
+        by_width * by_current
+    }
+}
+
 /// Recruitment calibrations of all channels of a stimulator.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Recruitment {
@@ -107,6 +126,18 @@ impl Recruitment {
             channel.validate()?;
         }
         Ok(Self { channels })
+    }
+
+    /// `channels` copies of one calibration.
+    pub fn uniform(channel: ChannelRecruitment, channels: usize) -> Result<Self, StimError> {
+        Self::new(vec![channel; channels])
+    }
+
+    /// `channels` channels of [`ChannelRecruitment::default`] (valid by construction).
+    pub fn default_channels(channels: usize) -> Self {
+        Self {
+            channels: vec![ChannelRecruitment::default(); channels],
+        }
     }
 
     /// The calibrations.
@@ -154,6 +185,27 @@ impl Recruitment {
 mod tests {
     use super::*;
     use proptest::prelude::*;
+
+    #[test]
+    fn stim_recruitment_inverse_undoes_the_map() {
+        let c = ChannelRecruitment::default();
+        let r = Recruitment::new(vec![c]).unwrap();
+        for u in [0.0, 1e-6, 0.25, 0.5, 1.0] {
+            let cmd = r.command(0, u, 0.0).unwrap();
+            assert!((c.excitation(&cmd) - u).abs() < 1e-12, "{u}");
+        }
+        let cmd = r.command(0, 0.8, 0.0).unwrap();
+        let half_current = StimCommand {
+            current_ma: c.current_ma / 2.0,
+            ..cmd
+        };
+        assert!((c.excitation(&half_current) - 0.4).abs() < 1e-12);
+        let short = StimCommand {
+            pulse_width_us: 10.0,
+            ..cmd
+        };
+        assert_eq!(c.excitation(&short), 0.0);
+    }
 
     #[test]
     fn stim_recruitment_maps_u_to_pulse_width() {

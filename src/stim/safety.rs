@@ -85,12 +85,14 @@ impl SafetyLimits {
     /// (0 if it has none). A command with zero current must have zero width (it is off,
     /// and off is always admitted); any other moves the width by at most the step.
     pub fn admits(&self, command: &StimCommand, previous_pulse_width_us: f64) -> bool {
+        // The slew counts from the previous width, or from the largest allowed one when the
+        // limits were lowered below it (`SafetyLimiter::set_limits`).
+        let from = previous_pulse_width_us.min(self.max_pulse_width_us);
         let width_ok = if command.current_ma == 0.0 {
             command.pulse_width_us == 0.0
         } else {
             (0.0..=self.max_pulse_width_us).contains(&command.pulse_width_us)
-                && (command.pulse_width_us - previous_pulse_width_us).abs()
-                    <= self.max_pulse_width_step_us
+                && (command.pulse_width_us - from).abs() <= self.max_pulse_width_step_us
         };
         command.channel < self.channels
             && (0.0..=self.max_current_ma).contains(&command.current_ma)
@@ -157,6 +159,23 @@ impl SafetyLimiter {
         &self.limits
     }
 
+    /// New limits for the same channels (a clinician's change mid-session), keeping each
+    /// channel's last command: a lowered limit binds from the next command on, a raised
+    /// one is reached within the pulse-width step from where the channel is. On error
+    /// nothing changes.
+    pub fn set_limits(&mut self, limits: SafetyLimits) -> Result<(), StimError> {
+        limits.validate()?;
+        if limits.channels != self.limits.channels {
+            return Err(StimError::Count {
+                field: "limits.channels",
+                found: limits.channels,
+                expected: self.limits.channels,
+            });
+        }
+        self.limits = limits;
+        Ok(())
+    }
+
     /// The last command passed on `channel`, if any.
     pub fn last(&self, channel: usize) -> Option<&StimCommand> {
         self.last.get(channel).and_then(Option::as_ref)
@@ -204,7 +223,11 @@ impl SafetyLimiter {
                 pulse_width_us = limits.max_pulse_width_us;
                 clamped.pulse_width = true;
             }
-            let (low, high) = step_bounds(previous, limits.max_pulse_width_step_us);
+            // Slew from the last width, or from the largest allowed one when the limits
+            // were lowered below it (a lowered limit binds at once: less is always safe).
+            let from = previous.min(limits.max_pulse_width_us);
+            let (low, high) = step_bounds(from, limits.max_pulse_width_step_us);
+            let high = high.min(limits.max_pulse_width_us);
             if pulse_width_us > high {
                 pulse_width_us = high;
                 clamped.pulse_width_step = true;
@@ -499,6 +522,48 @@ mod tests {
             err.to_string(),
             "`limits.max_current_ma` = -3 is invalid: it must be finite and > 0"
         );
+    }
+
+    #[test]
+    fn stim_lowered_limits_bind_at_once_and_raised_ones_after_the_slew() {
+        let mut limiter = SafetyLimiter::new(SafetyLimits::default()).unwrap();
+        for k in 0..8 {
+            limiter
+                .limit(command(0, 60.0, 400.0, k as f64 / 30.0))
+                .unwrap();
+        }
+        assert_eq!(limiter.last(0).unwrap().pulse_width_us, 400.0);
+        let low = SafetyLimits {
+            max_current_ma: 10.0,
+            max_pulse_width_us: 60.0,
+            ..SafetyLimits::default()
+        };
+        let before = limiter.clone();
+        assert!(
+            limiter
+                .set_limits(SafetyLimits { channels: 3, ..low })
+                .is_err()
+        );
+        assert_eq!(limiter, before);
+        limiter.set_limits(low).unwrap();
+        let next = limiter.limit(command(0, 60.0, 400.0, 1.0)).unwrap();
+        assert_eq!(
+            (next.command.current_ma, next.command.pulse_width_us),
+            (10.0, 60.0)
+        );
+        assert!(low.admits(&next.command, 400.0));
+        // Raised again: up from 60 µs by at most the step per command.
+        limiter.set_limits(SafetyLimits::default()).unwrap();
+        let widths: Vec<f64> = (0..4)
+            .map(|k| {
+                limiter
+                    .limit(command(0, 60.0, 400.0, 1.1 + k as f64 / 30.0))
+                    .unwrap()
+                    .command
+                    .pulse_width_us
+            })
+            .collect();
+        assert_eq!(widths, [110.0, 160.0, 210.0, 260.0]);
     }
 
     #[test]

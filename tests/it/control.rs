@@ -5,8 +5,9 @@ use crate::common::identify_arm;
 use fesarm::control::feasibility::{FeasibilitySettings, build_map, hold_error};
 use fesarm::control::follower::{FollowerSettings, reach, summarise};
 use fesarm::control::ik::{arm_dofs, wrist_ik};
-use fesarm::control::statics::{ClosedLoop, LoopSettings, Pid, PidGains};
+use fesarm::control::statics::{LoopSettings, Pid, PidGains};
 use fesarm::control::{ArmKnowledge, ControlError, ControllerSettings, StaticController};
+use fesarm::control::{PatientSide, TreatmentLoop, TreatmentParts};
 use fesarm::ident::identify::{self, IdentSettings, Identified};
 use fesarm::model::default_arm::default_model;
 use fesarm::sim::Plant;
@@ -133,44 +134,53 @@ fn pid_integral_is_clamped_against_windup() {
 }
 
 #[test]
-fn stimulation_changes_only_at_the_update_rate() {
+fn the_loop_keeps_the_update_rate() {
     let plant = plant();
     let id = identified();
     let k = ArmKnowledge::new(id, &plant).unwrap();
     let sample = id.data.training.iter().find(|s| s.flag.is_none()).unwrap();
     let goal = fesarm::control::statics::goal_at(&plant, &sample.q_rad);
     for hz in [13.3, 30.0, 50.0] {
-        let ctl = StaticController::new(&k, ControllerSettings::default()).unwrap();
         let settings = LoopSettings {
             update_hz: hz,
             ..LoopSettings::default()
         };
         let h = settings.h_s;
-        let mut lp =
-            ClosedLoop::new(&plant, ctl, plant.state_at(&sample.q_rad, true), settings).unwrap();
-        let mut changes = Vec::new();
-        let mut u_prev = lp.u.clone();
-        for _ in 0..667 {
-            let n = lp.update_times_s.len();
-            lp.step(&goal).unwrap();
-            if lp.u != u_prev {
-                assert!(lp.update_times_s.len() > n, "u changed between updates");
-                changes.push(lp.t_s);
-            }
-            u_prev = lp.u.clone();
+        let mut lp = TreatmentLoop::new(TreatmentParts {
+            plant: &plant,
+            knowledge: Some(&k),
+            group_elements: k.group_elements.clone(),
+            loop_settings: settings,
+            controller: ControllerSettings::default(),
+            side: PatientSide::paralysed(k.ngroups()),
+            x0: plant.state_at(&sample.q_rad, true),
+        })
+        .unwrap();
+        lp.place_at(&sample.q_rad).unwrap();
+        lp.set_goal(goal.clone());
+        let mut times = Vec::new();
+        let mut commands = Vec::new();
+        while lp.t_s() < 2.0 {
+            let tick = lp.tick(None).unwrap();
+            times.push(tick.t_s);
+            commands.push(tick.commands);
         }
-        let duration = 667.0 * h;
-        let expected = (duration * hz).ceil() as usize;
-        let updates = lp.update_times_s.len();
-        assert!(
-            updates.abs_diff(expected) <= 1,
-            "{hz} Hz: {updates} updates in {duration} s"
-        );
-        for w in lp.update_times_s.windows(2) {
+        // Each update governs one period, a whole number of plant steps give or take one.
+        for w in times.windows(2) {
             let dt = w[1] - w[0];
             assert!((dt - 1.0 / hz).abs() <= h + 1e-9, "{hz} Hz: interval {dt}");
         }
-        assert!(!changes.is_empty());
+        let expected = (lp.t_s() * hz).round() as usize;
+        assert!(
+            times.len().abs_diff(expected) <= 1,
+            "{hz} Hz: {} updates in {} s",
+            times.len(),
+            lp.t_s()
+        );
+        assert!(
+            commands.windows(2).any(|w| w[0] != w[1]),
+            "{hz} Hz: the stimulation never changed"
+        );
     }
 }
 

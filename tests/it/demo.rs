@@ -112,6 +112,7 @@ fn demo_meets_the_acceptance_and_writes_its_plots() {
         triggered * 1e3,
         ours * 1e3
     );
+    check_logged_commands(&v, &dir);
     for name in ["wrist_paths.svg", "error_over_time.svg", "sessions.svg"] {
         let text = std::fs::read_to_string(dir.join(name)).unwrap();
         assert!(text.contains("<svg") && text.contains("</svg>"), "{name}");
@@ -121,6 +122,140 @@ fn demo_meets_the_acceptance_and_writes_its_plots() {
         );
     }
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Every command the demo logged (`commands.csv`) is within the patient's limits and
+/// the limiter's slew, and the charge each trial reports is the charge of its logged
+/// commands (issue 19: the figures come from what a stimulator would have received).
+fn check_logged_commands(v: &Value, dir: &std::path::Path) {
+    let limits = &v["limits"];
+    let max_current = limits["max_current_ma"].as_f64().unwrap();
+    let max_width = limits["max_pulse_width_us"].as_f64().unwrap();
+    let max_step = limits["max_pulse_width_step_us"].as_f64().unwrap();
+    let (min_hz, max_hz) = (
+        limits["min_frequency_hz"].as_f64().unwrap(),
+        limits["max_frequency_hz"].as_f64().unwrap(),
+    );
+    let update_s = 1.0 / v["update_hz"].as_f64().unwrap();
+    let text = std::fs::read_to_string(dir.join("commands.csv")).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(
+        lines.next(),
+        Some("session,controller,trial,update,channel,current_ma,pulse_width_us,frequency_hz,t_s")
+    );
+    // (session, controller, trial) → charge (mC); (…, channel) → last width.
+    let mut charge = std::collections::BTreeMap::<(u64, String, u64), f64>::new();
+    let mut last = std::collections::HashMap::<(u64, String, u64, u64), (u64, f64)>::new();
+    let mut rows = 0usize;
+    let mut on = 0usize;
+    for line in lines {
+        let f: Vec<&str> = line.split(',').collect();
+        assert_eq!(f.len(), 9, "{line}");
+        let (session, controller): (u64, String) = (f[0].parse().unwrap(), f[1].to_string());
+        let (trial, update, channel): (u64, u64, u64) = (
+            f[2].parse().unwrap(),
+            f[3].parse().unwrap(),
+            f[4].parse().unwrap(),
+        );
+        let (current, width, hz): (f64, f64, f64) = (
+            f[5].parse().unwrap(),
+            f[6].parse().unwrap(),
+            f[7].parse().unwrap(),
+        );
+        rows += 1;
+        assert!(
+            current <= max_current + 1e-9,
+            "current {current} mA: {line}"
+        );
+        assert!(width <= max_width + 1e-9, "width {width} µs: {line}");
+        if current > 0.0 && width > 0.0 {
+            on += 1;
+            assert!((min_hz..=max_hz).contains(&hz), "rate {hz} Hz: {line}");
+        }
+        let key = (session, controller.clone(), trial, channel);
+        let previous = match last.get(&key) {
+            Some(&(u, w)) => {
+                assert_eq!(u + 1, update, "updates out of order: {line}");
+                w
+            }
+            None => {
+                assert_eq!(update, 0, "a trial starts at update 0: {line}");
+                0.0
+            }
+        };
+        // Off (zero current) is always allowed; any other width moves by at most the
+        // slew, up or down.
+        assert!(
+            current == 0.0 || (width - previous).abs() <= max_step + 1e-9,
+            "width moved {previous} → {width} µs in one update: {line}"
+        );
+        last.insert(key, (update, width));
+        *charge.entry((session, controller, trial)).or_default() +=
+            current * width * 1e-3 * hz * update_s * 1e-3;
+    }
+    assert!(rows > 10_000 && on > 1000, "{rows} commands, {on} on");
+    for s in v["sessions"].as_array().unwrap() {
+        let session = s["index"].as_u64().unwrap();
+        for c in ["emg_influenced", "emg_triggered", "open_loop"] {
+            for (k, t) in s["controllers"][c]["trials"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .enumerate()
+            {
+                let logged = charge
+                    .get(&(session, c.to_string(), k as u64))
+                    .copied()
+                    .unwrap_or(0.0);
+                let reported = t["stimulation_charge_mc"].as_f64().unwrap();
+                assert!(
+                    (logged - reported).abs() <= 1e-6 * reported.max(1.0),
+                    "session {session} {c} trial {k}: {reported} mC reported, {logged} mC logged"
+                );
+            }
+        }
+    }
+    eprintln!("{rows} logged commands ({on} on) within the limits and the slew");
+}
+
+/// The bar holds for other patients too: two more seeds (profile and starts).
+#[test]
+fn demo_meets_its_bar_on_other_seeds() {
+    for seed in [7u64, 23] {
+        let dir = temp_dir(&format!("demo-seed-{seed}"));
+        let out = Command::new(BIN)
+            .args(["demo", "--json", "--seed", &seed.to_string(), "--out"])
+            .arg(&dir)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+        let sessions = v["sessions"].as_array().unwrap();
+        let ours = median(finals(sessions, "emg_influenced"));
+        let triggered = median(finals(sessions, "emg_triggered"));
+        eprintln!(
+            "seed {seed}: EMG-influenced {:.1} mm, EMG-triggered {:.1} mm",
+            ours * 1e3,
+            triggered * 1e3
+        );
+        assert!(
+            ours <= 0.03,
+            "seed {seed}: EMG-influenced median {:.1} mm",
+            ours * 1e3
+        );
+        assert!(
+            triggered >= 2.0 * ours,
+            "seed {seed}: EMG-triggered {:.1} mm is not twice {:.1} mm",
+            triggered * 1e3,
+            ours * 1e3
+        );
+        check_logged_commands(&v, &dir);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }
 
 #[test]

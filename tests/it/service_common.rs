@@ -184,6 +184,40 @@ impl Rest {
     }
 }
 
+/// The service in this process on loopback ports, on the database in `dir`.
+pub async fn start_in_process(
+    dir: &TempDir,
+    options: fesarm::service::ServiceOptions,
+) -> fesarm::api::Running {
+    fesarm::api::start(fesarm::api::ServeConfig {
+        db: dir.0.join("fesarm.db"),
+        http: "127.0.0.1:0".parse().unwrap(),
+        grpc: "127.0.0.1:0".parse().unwrap(),
+        options,
+    })
+    .await
+    .unwrap()
+}
+
+/// Open a session of patient `pid` with a small identification and wait for it to
+/// succeed; the session id.
+pub async fn open_identified_session(rest: &Rest, pid: &str) -> String {
+    let session = rest
+        .ok(
+            &format!("/v1/patients/{pid}/sessions"),
+            json!({"identification": small_ident()}),
+        )
+        .await;
+    let job = wait_job(
+        rest,
+        session["identification_job_id"].as_str().unwrap(),
+        Duration::from_secs(180),
+    )
+    .await;
+    assert_eq!(job["status"], "succeeded", "{job}");
+    session["id"].as_str().unwrap().to_string()
+}
+
 /// Poll an identification job until it ends; the final job.
 pub async fn wait_job(rest: &Rest, job_id: &str, limit: Duration) -> Value {
     let t0 = std::time::Instant::now();
@@ -254,8 +288,21 @@ impl EmgSource {
     }
 
     pub fn frame(&mut self, session_id: &str, block: usize, activation: f64) -> pb::EmgFrame {
+        let per_channel = vec![activation; self.channels];
+        self.frame_with(session_id, block, &per_channel)
+    }
+
+    /// A frame with its own activation on each channel.
+    pub fn frame_with(
+        &mut self,
+        session_id: &str,
+        block: usize,
+        activation: &[f64],
+    ) -> pb::EmgFrame {
         let n = self.channels;
-        let act = vec![activation; block * n];
+        let act: Vec<f64> = (0..block)
+            .flat_map(|_| activation.iter().copied())
+            .collect();
         let mut pulses = Vec::new();
         let mut pb_pulses = Vec::new();
         for i in 0..block {
@@ -327,4 +374,23 @@ pub fn within_limits(
         prev_width_us[ch] = cmd.pulse_width_us;
     }
     Ok(())
+}
+
+/// Samples in the `k`-th 1/30 s frame of 2 kHz EMG: frames cut at the same sample counts
+/// as the engine's updates, so that each completes exactly one update.
+pub fn frame_len(k: u64) -> usize {
+    let edge = |k: u64| (k as f64 * 2000.0 / 30.0).round() as usize;
+    edge(k + 1) - edge(k)
+}
+
+/// A frame with no samples (a device whose amplifier died but which keeps sending).
+pub fn empty_frame(session_id: &str, sequence: u64, channels: usize) -> pb::EmgFrame {
+    pb::EmgFrame {
+        session_id: session_id.into(),
+        sequence,
+        device_timestamp_us: 0,
+        channels: vec![pb::ChannelSamples { samples: vec![] }; channels],
+        pulses: vec![],
+        measured: None,
+    }
 }

@@ -9,14 +9,7 @@ use serde_json::{Value, json};
 use std::time::Duration;
 
 async fn start(dir: &TempDir) -> fesarm::api::Running {
-    fesarm::api::start(fesarm::api::ServeConfig {
-        db: dir.0.join("fesarm.db"),
-        http: "127.0.0.1:0".parse().unwrap(),
-        grpc: "127.0.0.1:0".parse().unwrap(),
-        options: fesarm::service::ServiceOptions::default(),
-    })
-    .await
-    .unwrap()
+    start_in_process(dir, fesarm::service::ServiceOptions::default()).await
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -175,7 +168,7 @@ async fn clinic_flow_streaming_lineage_cross_clinic_stall_fault_and_bad_input() 
         let mut src = EmgSource::new(8, 7);
         let mut sent = Vec::new();
         for k in 0..500 {
-            let f = src.frame(&sid2, 40, 0.15);
+            let f = src.frame(&sid2, 40, 0.05);
             sent.push(f.clone());
             tx.send(f).await.unwrap();
             if k == 100 {
@@ -240,8 +233,10 @@ async fn clinic_flow_streaming_lineage_cross_clinic_stall_fault_and_bad_input() 
         "median wrist error {:.1} mm while holding",
         errs[150] * 1e3
     );
-    // The stream's EMG (15 % of MVC on every channel) is the patient's voluntary drive,
-    // credited by the assist-as-needed layer.
+    // The stream's EMG (5 % of MVC on every channel) is the patient's voluntary drive,
+    // made by the simulated arm and credited by the EMG-influenced layer (at 15 % every
+    // muscle co-contracting drags the hold to 72 mm: `treatment_chain` measures a
+    // cooperative patient and bursts).
     assert!(
         shares.iter().any(|s| *s > 0.0),
         "the voluntary share is measured"

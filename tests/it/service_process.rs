@@ -197,3 +197,70 @@ async fn sigkill_mid_job_then_restart_and_sigterm_drain() {
         "the drain is logged"
     );
 }
+
+/// Issue 19: a fault is on disk before the session answers, and a session that faulted
+/// before a SIGKILL is still faulted after the restart: it does not stimulate again.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_faulted_session_stays_faulted_across_a_sigkill() {
+    let dir = TempDir::new("fault-kill");
+    let db = dir.0.join("fesarm.db");
+    let key = create_key(&db, "Clinic", "clinician", None);
+    let mut server = spawn_server(&dir, "first.log").await;
+    let rest = Rest::new(&server.http, &key);
+    let pid = rest.ok("/v1/patients", json!({"name": "p"})).await["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let sid = open_identified_session(&rest, &pid).await;
+    // An absurd push throws the arm out of the model: the session faults.
+    let (s, v) = rest
+        .post(
+            &format!("/v1/sessions/{sid}/step"),
+            json!({"steps": 5, "hand_force_n": [1e300, 1e300, 0.0]}),
+        )
+        .await;
+    assert_eq!(s, 409, "{v}");
+    // SIGKILL at once: the fault was written before the answer.
+    server.child.kill().unwrap();
+    server.child.wait().unwrap();
+    let server = spawn_server(&dir, "second.log").await;
+    let rest = Rest::new(&server.http, &key);
+    let s = rest.get(&format!("/v1/sessions/{sid}")).await.1;
+    assert_eq!(s["status"], "faulted", "{s}");
+    assert!(
+        s["fault"]
+            .as_str()
+            .is_some_and(|f| f.contains("left the model")),
+        "{s}"
+    );
+    let (code, v) = rest
+        .post(
+            &format!("/v1/sessions/{sid}/step"),
+            json!({"steps": 1, "excitation": vec![0.5; 9]}),
+        )
+        .await;
+    assert_eq!(code, 409, "a faulted session does not stimulate: {v}");
+    let mut client = grpc_client(&server.grpc, &key).await;
+    let mut src = EmgSource::new(8, 4);
+    let mut st = client
+        .stream_emg(tokio_stream::iter(vec![src.frame(&sid, 67, 0.1)]))
+        .await
+        .unwrap()
+        .into_inner();
+    loop {
+        match st.message().await {
+            Ok(Some(u)) => {
+                assert!(
+                    u.commands.iter().all(|c| c.pulse_width_us == 0.0),
+                    "a faulted session stimulated: {u:?}"
+                );
+                assert_ne!(u.reason, pb::UpdateReason::Control as i32, "{u:?}");
+            }
+            Ok(None) => panic!("the stream ended without the fault"),
+            Err(e) => {
+                assert!(e.message().contains("left the model"), "{e:?}");
+                break;
+            }
+        }
+    }
+}

@@ -4,14 +4,17 @@
 
 use crate::common::identify_arm;
 use fesarm::control::assist::AssistSettings;
-use fesarm::control::statics::{ClosedLoop, LoopSettings, goal_at};
-use fesarm::control::therapy::{AssistedPatient, EmgSettings};
-use fesarm::control::{ArmKnowledge, ControllerSettings, StaticController};
+use fesarm::control::statics::{LoopSettings, goal_at};
+use fesarm::control::therapy::{EmgSettings, HealthyIntent, VirtualEmg};
+use fesarm::control::{
+    ArmKnowledge, ControllerSettings, PatientSide, Stimulation, TreatmentLoop, TreatmentParts,
+};
 use fesarm::ident::identify::{self, IdentSettings, Identified};
 use fesarm::model::default_arm::default_model;
 use fesarm::physio::{PatientProfile, VirtualPatient};
 use fesarm::sim::Plant;
 use fesarm::sim::kinematics::distance_m;
+use fesarm::stim::{Recruitment, SafetyLimits};
 
 fn identify(plant: &Plant) -> Identified {
     let settings = IdentSettings::default();
@@ -49,27 +52,42 @@ fn stimulation_falls_as_voluntary_capacity_rises() {
             g.capacity = capacity;
         }
         let patient = VirtualPatient::new(&model, &p, 0.003).expect("valid");
-        let actuation = AssistedPatient::new(
-            &arm,
-            patient,
-            &healthy,
-            &knowledge,
-            AssistSettings::default(),
-            &EmgSettings::default(),
-        )
-        .expect("patient in the loop");
-        let ctl = StaticController::new(&knowledge, ControllerSettings::default()).expect("ctl");
-        let x0 = arm.state_at(&sample.q_rad, true);
-        let mut lp = ClosedLoop::new(&arm, ctl, x0, LoopSettings::default()).expect("loop");
-        lp.actuation = Some(Box::new(actuation));
-        let steps = (4.0 / 0.003) as usize;
+        let m = knowledge.ngroups();
+        let (sensor, front) = VirtualEmg::new(&EmgSettings::default(), m).expect("electrodes");
+        let side = PatientSide {
+            assist: AssistSettings::default(),
+            policy: Stimulation::EmgInfluenced,
+            emg: Some(front),
+            recruitment: Recruitment::default_channels(m),
+            limits: SafetyLimits {
+                channels: m,
+                ..SafetyLimits::default()
+            },
+            patient: Some(patient),
+            intent: Box::new(HealthyIntent::new(&healthy, &knowledge).expect("same groups")),
+            sensor: Some(Box::new(sensor)),
+        };
+        let mut lp = TreatmentLoop::new(TreatmentParts {
+            plant: &arm,
+            knowledge: Some(&knowledge),
+            group_elements: knowledge.group_elements.clone(),
+            loop_settings: LoopSettings::default(),
+            controller: ControllerSettings::default(),
+            side,
+            x0: arm.state_at(&sample.q_rad, true),
+        })
+        .expect("loop");
+        lp.place_at(&sample.q_rad).expect("posture");
+        lp.set_goal(goal.clone());
+        let updates = 120; // 4 s at 30 Hz
         let mut stim_late = 0.0;
-        for k in 0..steps {
-            lp.step(&goal).expect("finite");
-            if k >= steps / 2 {
-                stim_late += lp.u.iter().sum::<f64>();
+        for k in 0..updates {
+            let tick = lp.tick(None).expect("finite");
+            if k >= updates / 2 {
+                stim_late += tick.u_applied.iter().sum::<f64>();
             }
         }
+        let steps = updates;
         let error_m = distance_m(&lp.wrist_m(), &goal.wrist_m);
         results.push((capacity, stim_late / (steps - steps / 2) as f64, error_m));
     }
