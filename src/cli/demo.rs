@@ -115,10 +115,7 @@ fn write_commands(report: &RehabReport, out: &std::path::Path) -> Result<PathBuf
         }
     }
     let path = out.join("commands.csv");
-    std::fs::write(&path, text).map_err(|source| CliError::Io {
-        path: path.display().to_string(),
-        source,
-    })?;
+    io::write_atomic(&path, text.as_bytes())?;
     Ok(path)
 }
 

@@ -28,7 +28,7 @@
 
 use super::assist::{AssistSettings, assist};
 use super::statics::{
-    ArmKnowledge, ControlError, ControllerSettings, Goal, LoopSettings, StaticController, invalid,
+    ArmKnowledge, ControlError, ControllerSettings, Goal, LoopSettings, StaticController,
 };
 use crate::emg::{EmgProcessor, MvcCalibration, ProcessorConfig, Pulse};
 use crate::ident::protocol::WristPi;
@@ -98,22 +98,7 @@ pub enum Stimulation {
 }
 
 impl Stimulation {
-    pub fn validate(&self, groups: usize) -> Result<(), ControlError> {
-        let check = |field: &str, u: &[f64]| {
-            if u.len() != groups {
-                return Err(invalid(
-                    field,
-                    format!("has {} values for {groups} groups", u.len()),
-                ));
-            }
-            match u
-                .iter()
-                .position(|x| !(x.is_finite() && (0.0..=1.0).contains(x)))
-            {
-                Some(i) => Err(invalid(format!("{field}[{i}]"), "must be in [0, 1]")),
-                None => Ok(()),
-            }
-        };
+    pub fn validate(&self, groups: usize) -> Result<(), TreatmentError> {
         match self {
             Stimulation::EmgInfluenced => Ok(()),
             Stimulation::EmgTriggered {
@@ -121,23 +106,23 @@ impl Stimulation {
                 threshold,
                 ramp_s,
             } => {
-                check("pattern", pattern)?;
+                check_excitation("pattern", pattern, groups)?;
                 if !(threshold.is_finite() && *threshold > 0.0) {
-                    return Err(invalid("threshold", "must be finite and > 0"));
+                    return Err(bad("threshold", "must be finite and > 0"));
                 }
                 if !(ramp_s.is_finite() && *ramp_s >= 0.0) {
-                    return Err(invalid("ramp_s", "must be finite and ≥ 0"));
+                    return Err(bad("ramp_s", "must be finite and ≥ 0"));
                 }
                 Ok(())
             }
             Stimulation::OpenLoop { pattern } => {
                 if pattern.is_empty() {
-                    return Err(invalid("pattern", "is empty"));
+                    return Err(bad("pattern", "is empty"));
                 }
                 pattern
                     .iter()
                     .enumerate()
-                    .try_for_each(|(k, u)| check(&format!("pattern[{k}]"), u))
+                    .try_for_each(|(k, u)| check_excitation(&format!("pattern[{k}]"), u, groups))
             }
         }
     }
@@ -414,6 +399,31 @@ pub struct TreatmentLoop<'a> {
     s: LoopState,
 }
 
+/// One calibration per stimulation group.
+fn check_recruitment_channels(
+    recruitment: &Recruitment,
+    groups: usize,
+) -> Result<(), TreatmentError> {
+    if recruitment.channels().len() != groups {
+        return Err(bad(
+            "recruitment",
+            format!(
+                "{} calibrations for {groups} groups",
+                recruitment.channels().len()
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Joint angles for every DoF of the plant.
+fn check_q_rad(plant: &Plant, q_rad: &[f64]) -> Result<(), TreatmentError> {
+    if q_rad.len() != plant.ndof() {
+        return Err(bad("q_rad", format!("needs {} joint angles", plant.ndof())));
+    }
+    Ok(())
+}
+
 fn check_excitation(field: &str, u: &[f64], groups: usize) -> Result<(), TreatmentError> {
     if u.len() != groups {
         return Err(bad(
@@ -468,15 +478,7 @@ impl<'a> TreatmentLoop<'a> {
             return Err(bad("groups", format!("element {e} is not in the plant")));
         }
         policy.validate(m)?;
-        if recruitment.channels().len() != m {
-            return Err(bad(
-                "recruitment",
-                format!(
-                    "{} calibrations for {m} groups",
-                    recruitment.channels().len()
-                ),
-            ));
-        }
+        check_recruitment_channels(&recruitment, m)?;
         if limits.channels != m {
             return Err(bad(
                 "safety_limits.channels",
@@ -606,9 +608,7 @@ impl<'a> TreatmentLoop<'a> {
         side: PatientSide<'a>,
         q_rad: &[f64],
     ) -> Result<TreatmentLoop<'a>, TreatmentError> {
-        if q_rad.len() != plant.ndof() {
-            return Err(bad("q_rad", format!("needs {} joint angles", plant.ndof())));
-        }
+        check_q_rad(plant, q_rad)?;
         let mut lp = TreatmentLoop::new(TreatmentParts {
             plant,
             knowledge: Some(knowledge),
@@ -635,12 +635,7 @@ impl<'a> TreatmentLoop<'a> {
     /// Put the arm at rest at `q_rad` (the goal's posture) and hold it there with the
     /// stabilising hand force for the loop's `aux_steps` (§6.1).
     pub fn place_at(&mut self, q_rad: &[f64]) -> Result<(), TreatmentError> {
-        if q_rad.len() != self.plant.ndof() {
-            return Err(bad(
-                "q_rad",
-                format!("needs {} joint angles", self.plant.ndof()),
-            ));
-        }
+        check_q_rad(self.plant, q_rad)?;
         let x = self.plant.state_at(q_rad, true);
         self.s.stepper = Stepper::new(self.plant, x, self.s.settings.h_s)
             .map_err(|e| bad("q_rad", e.to_string()))?;
@@ -751,16 +746,7 @@ impl<'a> TreatmentLoop<'a> {
         limits: SafetyLimits,
         recruitment: Recruitment,
     ) -> Result<(), TreatmentError> {
-        let m = self.groups();
-        if recruitment.channels().len() != m {
-            return Err(bad(
-                "recruitment",
-                format!(
-                    "{} calibrations for {m} groups",
-                    recruitment.channels().len()
-                ),
-            ));
-        }
+        check_recruitment_channels(&recruitment, self.groups())?;
         self.s
             .limiter
             .set_limits(limits)
@@ -975,12 +961,7 @@ impl<'a> TreatmentLoop<'a> {
     /// One update period of plant steps under the commands in force.
     pub fn advance(&mut self) -> Result<(), TreatmentError> {
         self.check_fault()?;
-        let t_end = self
-            .s
-            .scheduled_s
-            .or(self.s.last_update_s)
-            .unwrap_or(self.s.t_s)
-            + self.period_s();
+        let t_end = self.s.scheduled_s.unwrap_or(self.s.t_s) + self.period_s();
         let h = self.s.settings.h_s;
         // Half a step of slack, so that a period of a whole number of steps is kept
         // exactly despite round-off in t.

@@ -17,7 +17,7 @@ use crate::ident::identify::{Identified, stim_groups};
 use crate::model::Model;
 use crate::physio::{PatientProfile, PhysioError, VirtualPatient};
 use crate::sim::Plant;
-use crate::stim::{ChannelRecruitment, Recruitment, StimulatorEnvelope};
+use crate::stim::{ChannelRecruitment, Recruitment, SafetyLimits, StimulatorEnvelope};
 use crate::store::{PatientRow, SessionRow, Store, StoreError, now_rfc3339};
 use auth::{Caller, Role};
 use engine::{EmgSetup, EngineError, EngineSpec, EngineState};
@@ -247,6 +247,18 @@ fn check_recruitment(
         })?;
     }
     Ok(())
+}
+
+/// A patient's limits and recruitment together: the limits inside the envelope, then
+/// each channel's recruitment inside the limits.
+fn check_stimulation(
+    limits: &PatientLimits,
+    recruitment: &[ChannelRecruitment],
+    groups: usize,
+    envelope: &StimulatorEnvelope,
+) -> Result<(), ApiError> {
+    check_limits(limits, groups, envelope)?;
+    check_recruitment(recruitment, groups, envelope, limits)
 }
 
 /// A profile error as a 400 naming the field under `profile`.
@@ -660,11 +672,10 @@ impl Service {
             return Err(ApiError::invalid("stim_groups", "at most 32 groups"));
         }
         let limits = req.safety_limits.unwrap_or_default();
-        check_limits(&limits, groups.len(), &self.envelope)?;
         let recruitment = req
             .recruitment
             .unwrap_or_else(|| vec![ChannelRecruitment::default(); groups.len()]);
-        check_recruitment(&recruitment, groups.len(), &self.envelope, &limits)?;
+        check_stimulation(&limits, &recruitment, groups.len(), &self.envelope)?;
         let emg = req.emg.unwrap_or_else(|| EmgSetup::default_for(&groups));
         emg.validate(&groups)?;
         let profile_json = match &req.profile {
@@ -730,8 +741,7 @@ impl Service {
         let limits = req.safety_limits.unwrap_or(s.limits);
         let recruitment = req.recruitment.clone().unwrap_or(s.recruitment.clone());
         if stimulation_changed {
-            check_limits(&limits, s.groups.len(), &self.envelope)?;
-            check_recruitment(&recruitment, s.groups.len(), &self.envelope, &limits)?;
+            check_stimulation(&limits, &recruitment, s.groups.len(), &self.envelope)?;
         }
         if let Some(e) = &req.emg {
             e.validate(&s.groups)?;
@@ -808,15 +818,7 @@ impl Service {
         let limits = new.0.for_channels(groups);
         let mut done = Vec::new();
         for h in self.live_sessions_of(patient_id) {
-            let r = self
-                .ask(&h, |reply| Msg::SetLimits {
-                    limits,
-                    recruitment: recruitment.clone(),
-                    reply,
-                })
-                .await
-                .and_then(|r| r.map_err(ApiError::from));
-            match r {
+            match self.send_limits(&h, limits, &recruitment).await {
                 Ok(()) => done.push(h),
                 // A session whose thread has ended stimulates no more.
                 Err(ApiError::Unavailable(_)) => {}
@@ -840,17 +842,29 @@ impl Service {
             return;
         };
         for h in sessions {
-            let r = self
-                .ask(h, |reply| Msg::SetLimits {
-                    limits: limits.for_channels(groups),
-                    recruitment: recruitment.clone(),
-                    reply,
-                })
-                .await;
-            if !matches!(r, Ok(Ok(()))) {
-                tracing::error!(session = %h.id, "restoring the limits of an open session failed");
+            if let Err(e) = self
+                .send_limits(h, limits.for_channels(groups), &recruitment)
+                .await
+            {
+                tracing::error!(session = %h.id, error = %e, "restoring the limits of an open session failed");
             }
         }
+    }
+
+    /// Limits and recruitment into one open session's loop, in force from its next update.
+    async fn send_limits(
+        &self,
+        h: &SessionHandle,
+        limits: SafetyLimits,
+        recruitment: &Recruitment,
+    ) -> Result<(), ApiError> {
+        self.ask(h, |reply| Msg::SetLimits {
+            limits,
+            recruitment: recruitment.clone(),
+            reply,
+        })
+        .await
+        .and_then(|r| r.map_err(ApiError::from))
     }
 
     pub async fn archive_patient(&self, caller: &Caller, id: &str) -> Result<(), ApiError> {
@@ -881,16 +895,12 @@ impl Service {
     /// inside this stimulator's range: 409 naming the field, nothing clamped.
     fn check_fits_envelope(&self, p: &PatientRow) -> Result<(), ApiError> {
         let s = decode_patient(p)?;
-        check_limits(&s.limits, s.groups.len(), &self.envelope)
-            .and_then(|()| {
-                check_recruitment(&s.recruitment, s.groups.len(), &self.envelope, &s.limits)
-            })
-            .map_err(|e| {
-                ApiError::Precondition(format!(
-                    "the patient's stored settings do not fit this deployment's stimulator \
+        check_stimulation(&s.limits, &s.recruitment, s.groups.len(), &self.envelope).map_err(|e| {
+            ApiError::Precondition(format!(
+                "the patient's stored settings do not fit this deployment's stimulator \
                      ({e}); PATCH the patient first"
-                ))
-            })
+            ))
+        })
     }
 
     fn spec_for(&self, p: &PatientRow, cfg: &SessionConfig) -> Result<EngineSpec, ApiError> {

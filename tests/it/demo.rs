@@ -25,6 +25,46 @@ fn median(mut v: Vec<f64>) -> f64 {
     }
 }
 
+/// `fesarm demo --json` with `args` into `dir`; its JSON.
+fn run_demo(dir: &std::path::Path, args: &[&str]) -> Value {
+    let out = Command::new(BIN)
+        .args(["demo", "--json"])
+        .args(args)
+        .arg("--out")
+        .arg(dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// The demo's bar over all sessions' trials: EMG-influenced median final error ≤ 3 cm
+/// and at least twice better than EMG-triggered.
+fn assert_meets_the_bar(sessions: &[Value], run: &str) {
+    let ours = median(finals(sessions, "emg_influenced"));
+    let triggered = median(finals(sessions, "emg_triggered"));
+    eprintln!(
+        "{run}: median final error over all sessions: EMG-influenced {:.1} mm, EMG-triggered {:.1} mm",
+        ours * 1e3,
+        triggered * 1e3
+    );
+    assert!(
+        ours <= 0.03,
+        "{run}: EMG-influenced median {:.1} mm",
+        ours * 1e3
+    );
+    assert!(
+        triggered >= 2.0 * ours,
+        "{run}: EMG-triggered {:.1} mm is not twice {:.1} mm",
+        triggered * 1e3,
+        ours * 1e3
+    );
+}
+
 /// Every trial's final error of one controller, over all sessions.
 fn finals(sessions: &[Value], controller: &str) -> Vec<f64> {
     sessions
@@ -43,17 +83,7 @@ fn finals(sessions: &[Value], controller: &str) -> Vec<f64> {
 #[test]
 fn demo_meets_the_acceptance_and_writes_its_plots() {
     let dir = temp_dir("demo");
-    let out = Command::new(BIN)
-        .args(["demo", "--json", "--out"])
-        .arg(&dir)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let v = run_demo(&dir, &[]);
     let sessions = v["sessions"].as_array().unwrap();
     assert_eq!(sessions.len(), 5);
     eprintln!("wall {:.1} s", v["wall_s"].as_f64().unwrap());
@@ -98,20 +128,7 @@ fn demo_meets_the_acceptance_and_writes_its_plots() {
             line("open_loop")
         );
     }
-    let ours = median(finals(sessions, "emg_influenced"));
-    let triggered = median(finals(sessions, "emg_triggered"));
-    eprintln!(
-        "median final error over all sessions: EMG-influenced {:.1} mm, EMG-triggered {:.1} mm",
-        ours * 1e3,
-        triggered * 1e3
-    );
-    assert!(ours <= 0.03, "EMG-influenced median {:.1} mm", ours * 1e3);
-    assert!(
-        triggered >= 2.0 * ours,
-        "EMG-triggered {:.1} mm is not twice {:.1} mm",
-        triggered * 1e3,
-        ours * 1e3
-    );
+    assert_meets_the_bar(sessions, "default profile");
     check_logged_commands(&v, &dir);
     for name in ["wrist_paths.svg", "error_over_time.svg", "sessions.svg"] {
         let text = std::fs::read_to_string(dir.join(name)).unwrap();
@@ -223,36 +240,9 @@ fn check_logged_commands(v: &Value, dir: &std::path::Path) {
 fn demo_meets_its_bar_on_other_seeds() {
     for seed in [7u64, 23] {
         let dir = temp_dir(&format!("demo-seed-{seed}"));
-        let out = Command::new(BIN)
-            .args(["demo", "--json", "--seed", &seed.to_string(), "--out"])
-            .arg(&dir)
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+        let v = run_demo(&dir, &["--seed", &seed.to_string()]);
         let sessions = v["sessions"].as_array().unwrap();
-        let ours = median(finals(sessions, "emg_influenced"));
-        let triggered = median(finals(sessions, "emg_triggered"));
-        eprintln!(
-            "seed {seed}: EMG-influenced {:.1} mm, EMG-triggered {:.1} mm",
-            ours * 1e3,
-            triggered * 1e3
-        );
-        assert!(
-            ours <= 0.03,
-            "seed {seed}: EMG-influenced median {:.1} mm",
-            ours * 1e3
-        );
-        assert!(
-            triggered >= 2.0 * ours,
-            "seed {seed}: EMG-triggered {:.1} mm is not twice {:.1} mm",
-            triggered * 1e3,
-            ours * 1e3
-        );
+        assert_meets_the_bar(sessions, &format!("seed {seed}"));
         check_logged_commands(&v, &dir);
         let _ = std::fs::remove_dir_all(&dir);
     }

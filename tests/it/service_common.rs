@@ -342,6 +342,17 @@ impl EmgSource {
     }
 }
 
+/// A streamed command as the core's, from `t_s`.
+pub fn stim_command(c: &pb::StimCommand, t_s: f64) -> fesarm::stim::StimCommand {
+    fesarm::stim::StimCommand {
+        channel: c.channel as usize,
+        current_ma: c.current_ma,
+        pulse_width_us: c.pulse_width_us,
+        frequency_hz: c.frequency_hz,
+        t_s,
+    }
+}
+
 /// Every command of an update is within the patient's limits (given the previous widths).
 pub fn within_limits(
     update: &pb::StimulationUpdate,
@@ -357,13 +368,7 @@ pub fn within_limits(
     }
     for c in &update.commands {
         let ch = c.channel as usize;
-        let cmd = fesarm::stim::StimCommand {
-            channel: ch,
-            current_ma: c.current_ma,
-            pulse_width_us: c.pulse_width_us,
-            frequency_hz: c.frequency_hz,
-            t_s: update.t_s,
-        };
+        let cmd = stim_command(c, update.t_s);
         let admitted = limits.admits(&cmd, prev_width_us[ch]);
         if !admitted {
             return Err(format!(

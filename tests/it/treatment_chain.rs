@@ -23,6 +23,8 @@ struct Clinic {
     key: String,
     pid: String,
     sid: String,
+    /// The patient's stimulation groups.
+    groups: usize,
     _dir: TempDir,
 }
 
@@ -41,12 +43,17 @@ async fn clinic(tag: &str) -> Clinic {
         .unwrap()
         .to_string();
     let sid = open_identified_session(&rest, &pid).await;
+    let groups = rest.get(&format!("/v1/patients/{pid}")).await.1["stim_groups"]
+        .as_array()
+        .unwrap()
+        .len();
     Clinic {
         server,
         rest,
         key,
         pid,
         sid,
+        groups,
         _dir: dir,
     }
 }
@@ -144,7 +151,7 @@ async fn limits_reach_open_sessions_and_the_stream_rules_hold() {
     let rest = &c.rest;
     let patient_path = format!("/v1/patients/{}", c.pid);
     let patient = rest.get(&patient_path).await.1;
-    let groups = patient["stim_groups"].as_array().unwrap().len();
+    let groups = c.groups;
 
     // The envelope (a RehaStim 2 by default) and the patient's own limits: 400 naming the
     // field, the patient unchanged.
@@ -452,10 +459,7 @@ async fn limits_reach_open_sessions_and_the_stream_rules_hold() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_reidentification_mid_stream_keeps_the_slew() {
     let c = clinic("swap").await;
-    let groups = c.rest.get(&format!("/v1/patients/{}", c.pid)).await.1["stim_groups"]
-        .as_array()
-        .unwrap()
-        .len();
+    let groups = c.groups;
     let v1 = c.rest.get(&format!("/v1/sessions/{}", c.sid)).await.1["model_version_id"]
         .as_str()
         .unwrap()
@@ -519,28 +523,20 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// The excitation each command delivers under the default recruitment (40–300 µs at
-/// 30 mA).
+/// The excitation each command delivers under the default recruitment
+/// (`ChannelRecruitment::excitation`).
 fn delivered(u: &pb::StimulationUpdate) -> Vec<f64> {
+    let recruitment = fesarm::stim::ChannelRecruitment::default();
     u.commands
         .iter()
-        .map(|c| {
-            if c.current_ma == 0.0 || c.pulse_width_us < 40.0 {
-                0.0
-            } else {
-                ((c.pulse_width_us - 40.0) / 260.0).clamp(0.0, 1.0) * (c.current_ma / 30.0).min(1.0)
-            }
-        })
+        .map(|c| recruitment.excitation(&stim_command(c, u.t_s)))
         .collect()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn emg_credited_is_emg_applied() {
     let c = clinic("coop").await;
-    let groups = c.rest.get(&format!("/v1/patients/{}", c.pid)).await.1["stim_groups"]
-        .as_array()
-        .unwrap()
-        .len();
+    let groups = c.groups;
     let mut st = Stream::open(&c, 9).await;
     // Quiet EMG: the stimulation alone holds the goal.
     let quiet = vec![0.02; 8];
