@@ -13,7 +13,7 @@ use serde::de::DeserializeOwned;
 pub struct ErrorDetail {
     /// Stable machine-readable code: `invalid_argument`, `not_found`, `unauthenticated`,
     /// `permission_denied`, `conflict`, `failed_precondition`, `payload_too_large`,
-    /// `method_not_allowed`, `unavailable`, `internal`.
+    /// `unsupported_media_type`, `method_not_allowed`, `unavailable`, `internal`.
     pub code: String,
     pub message: String,
     /// The offending field, for `invalid_argument`.
@@ -41,6 +41,7 @@ pub fn status_of(e: &ApiError) -> StatusCode {
         ApiError::Forbidden(_) => StatusCode::FORBIDDEN,
         ApiError::Conflict(_) | ApiError::Precondition(_) => StatusCode::CONFLICT,
         ApiError::TooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
+        ApiError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
         ApiError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
         ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
     }
@@ -81,6 +82,22 @@ impl<S: Send + Sync, T: DeserializeOwned> FromRequest<S> for Body<T> {
     type Rejection = RestError;
 
     async fn from_request(req: Request, state: &S) -> Result<Self, Self::Rejection> {
+        // `application/json` or a `+json` type, with parameters (charset) or without.
+        let declared = req
+            .headers()
+            .get(axum::http::header::CONTENT_TYPE)
+            .map(|v| String::from_utf8_lossy(v.as_bytes()).to_ascii_lowercase());
+        let is_json = declared.as_deref().is_some_and(|t| {
+            let essence = t.split(';').next().unwrap_or("").trim();
+            essence == "application/json"
+                || (essence.starts_with("application/") && essence.ends_with("+json"))
+        });
+        if !is_json {
+            return Err(RestError(ApiError::UnsupportedMediaType(format!(
+                "the body must be JSON (`content-type: application/json`), not {}",
+                declared.map_or("undeclared".to_string(), |t| format!("`{t}`"))
+            ))));
+        }
         let bytes = axum::body::Bytes::from_request(req, state)
             .await
             .map_err(|e| {

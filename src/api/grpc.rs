@@ -46,6 +46,7 @@ pub fn status_of(e: ApiError) -> Status {
         ApiError::Conflict(_) => Status::aborted(msg),
         ApiError::Precondition(_) => Status::failed_precondition(msg),
         ApiError::TooLarge(_) => Status::resource_exhausted(msg),
+        ApiError::UnsupportedMediaType(_) => Status::invalid_argument(msg),
         ApiError::Unavailable(_) => Status::unavailable(msg),
         ApiError::Internal(_) => Status::internal(msg),
     }
@@ -69,7 +70,7 @@ fn session_pb(s: SessionDto) -> pb::Session {
     pb::Session {
         id: s.id,
         patient_id: s.patient_id,
-        status: s.status,
+        status: s.status.to_string(),
         model_version_id: s.model_version_id.unwrap_or_default(),
         t_s: s.t_s.unwrap_or(0.0),
         wrist_m: s.wrist_m.map(|w| w.to_vec()).unwrap_or_default(),
@@ -113,9 +114,12 @@ fn zero_update(
     rejected: u64,
     message: String,
 ) -> pb::StimulationUpdate {
+    let error = st.wrist_error_m;
     pb::StimulationUpdate {
         session_id: h.id.clone(),
-        update_index: st.updates,
+        // A stop is not a control update: it follows the last one and carries its index
+        // (the next control update takes the next), with the last known wrist error.
+        update_index: st.updates.saturating_sub(1),
         t_s: st.t_s,
         commands: st
             .commands
@@ -127,8 +131,9 @@ fn zero_update(
                 frequency_hz: c.frequency_hz,
             })
             .collect(),
-        wrist_error_m: Vec::new(),
-        wrist_error_norm_m: 0.0,
+        wrist_error_m: error.map_or_else(Vec::new, |e| e.to_vec()),
+        wrist_error_norm_m: error
+            .map_or(0.0, |e| crate::sim::kinematics::distance_m(&e, &[0.0; 3])),
         voluntary_share: 0.0,
         model_version_id: h.model_version().unwrap_or_default(),
         server_latency_us: 0,
@@ -160,7 +165,7 @@ async fn send_stall(
     h: &SessionHandle,
     out: &Out,
     st: Option<Stopped>,
-    last_t_s: f64,
+    last: &Stopped,
     seq: u64,
     rejected: u64,
 ) -> bool {
@@ -168,15 +173,16 @@ async fn send_stall(
     service.metrics.stalls.fetch_add(1, Ordering::Relaxed);
     tracing::warn!(session = %h.id, "no control update for 200 ms: stimulation to zero");
     let st = st.unwrap_or_else(|| Stopped {
-        t_s: last_t_s,
-        updates: 0,
+        t_s: last.t_s,
+        updates: last.updates,
+        wrist_error_m: last.wrist_error_m,
         commands: h
             .spec
             .recruitment
             .channels()
             .iter()
             .enumerate()
-            .map(|(channel, c)| crate::stim::StimCommand::off(channel, c.frequency_hz, last_t_s))
+            .map(|(channel, c)| crate::stim::StimCommand::off(channel, c.frequency_hz, last.t_s))
             .collect(),
     });
     let up = zero_update(
@@ -225,7 +231,7 @@ async fn run_stream(
             .await;
         return;
     }
-    let h = match service.live_session(&caller, &session_id).await {
+    let h = match service.stimulating_session(&caller, &session_id).await {
         Ok(h) => h,
         Err(e) => {
             let _ = out.send(Err(status_of(e))).await;
@@ -252,7 +258,13 @@ async fn run_stream(
     // nothing, sends frames too short to complete an update, or the actor is busy.
     let mut progress_at = Instant::now();
     let mut stalled = false;
-    let mut last_t_s = 0.0;
+    // The last completed update, for a stall the busy actor cannot answer.
+    let mut last = Stopped {
+        t_s: 0.0,
+        updates: 0,
+        commands: Vec::new(),
+        wrist_error_m: None,
+    };
     let mut next = Some(first);
     let end: Option<StopReason> = loop {
         let frame = match next.take() {
@@ -264,7 +276,7 @@ async fn run_stream(
                         Err(_) if !stalled => {
                             stalled = true;
                             let st = service.stop_stimulation(&h, StopReason::Stall).await;
-                            if !send_stall(&service, &h, &out, st, last_t_s, last_seq.unwrap_or(0), rejected).await {
+                            if !send_stall(&service, &h, &out, st, &last, last_seq.unwrap_or(0), rejected).await {
                                 break Some(StopReason::Disconnect);
                             }
                             continue;
@@ -329,7 +341,7 @@ async fn run_stream(
                     tokio::spawn(async move {
                         stopper.stop_stimulation(&busy, StopReason::Stall).await;
                     });
-                    if !send_stall(&service, &h, &out, None, last_t_s, last_seq.unwrap_or(0), rejected).await {
+                    if !send_stall(&service, &h, &out, None, &last, last_seq.unwrap_or(0), rejected).await {
                         break Err(ApiError::Unavailable("the client went away".into()));
                     }
                 }
@@ -349,7 +361,9 @@ async fn run_stream(
                 if let Some(u) = updates.last() {
                     progress_at = Instant::now();
                     stalled = false;
-                    last_t_s = u.t_s;
+                    last.t_s = u.t_s;
+                    last.updates = u.update_index + 1;
+                    last.wrist_error_m = Some(u.wrist_error_m);
                 }
                 for u in updates {
                     let msg = pb::StimulationUpdate {
@@ -539,7 +553,7 @@ impl FesArm for GrpcApi {
         tokio::spawn(async move {
             let send = |p: &crate::service::JobProgress| pb::IdentificationProgress {
                 job_id: job.id.clone(),
-                status: p.status.clone(),
+                status: p.status.to_string(),
                 done: p.done as u32,
                 total: p.total as u32,
                 model_version_id: p.model_version_id.clone().unwrap_or_default(),
@@ -550,7 +564,7 @@ impl FesArm for GrpcApi {
                     let _ = tx
                         .send(Ok(pb::IdentificationProgress {
                             job_id: j.id,
-                            status: j.status,
+                            status: j.status.to_string(),
                             done: j.progress_done as u32,
                             total: j.progress_total as u32,
                             model_version_id: j.model_version_id.unwrap_or_default(),
@@ -562,7 +576,7 @@ impl FesArm for GrpcApi {
             };
             loop {
                 let p = w.borrow_and_update().clone();
-                let terminal = matches!(p.status.as_str(), "succeeded" | "failed" | "cancelled");
+                let terminal = !p.status.is_active();
                 if tx.send(Ok(send(&p))).await.is_err() || terminal {
                     return;
                 }

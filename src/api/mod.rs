@@ -73,10 +73,17 @@ pub async fn start(cfg: ServeConfig) -> Result<Running, String> {
     health_reporter
         .set_serving::<grpc::pb::fes_arm_server::FesArmServer<grpc::GrpcApi>>()
         .await;
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(grpc::pb::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    // Both reflection versions: grpcurl speaks v1, Python's grpcio-reflection v1alpha.
+    let reflection = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(grpc::pb::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let reflection_v1 = reflection()
         .build_v1()
+        .map_err(|e| format!("gRPC reflection: {e}"))?;
+    let reflection_v1alpha = reflection()
+        .build_v1alpha()
         .map_err(|e| format!("gRPC reflection: {e}"))?;
     let api = grpc::pb::fes_arm_server::FesArmServer::new(grpc::GrpcApi {
         service: service.clone(),
@@ -89,7 +96,8 @@ pub async fn start(cfg: ServeConfig) -> Result<Running, String> {
         let r = tonic::transport::Server::builder()
             .tcp_nodelay(true)
             .add_service(health_service)
-            .add_service(reflection)
+            .add_service(reflection_v1)
+            .add_service(reflection_v1alpha)
             .add_service(api)
             .serve_with_incoming_shutdown(incoming, async move {
                 let _ = rx.wait_for(|v| *v).await;
@@ -119,6 +127,7 @@ impl Running {
         let t0 = std::time::Instant::now();
         tracing::info!("draining");
         self.service.begin_drain();
+        self.service.cancel_all_work("server stopping").await;
         // Let the streams send their final updates before the servers stop.
         tokio::time::sleep(Duration::from_millis(100)).await;
         let _ = self.stop.send(true);
@@ -136,7 +145,7 @@ impl Running {
         let left = DRAIN_DEADLINE.saturating_sub(t0.elapsed());
         let _ = tokio::time::timeout(left, async {
             self.service.shutdown_sessions().await;
-            self.service.store.close().await;
+            self.service.close_store().await;
         })
         .await;
         tracing::info!(elapsed_ms = t0.elapsed().as_millis() as u64, "stopped");

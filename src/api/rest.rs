@@ -9,7 +9,7 @@ use crate::service::types::*;
 use crate::service::{ApiError, Service};
 use axum::extract::{FromRequestParts, Path, State};
 use axum::http::request::Parts;
-use axum::http::{HeaderValue, StatusCode, header};
+use axum::http::{HeaderValue, StatusCode, Uri, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{MethodRouter, get, post};
 use axum::{Json, Router};
@@ -224,10 +224,39 @@ async fn create_clinic(
     Ok(Json(s.create_clinic(&c, b).await?))
 }
 
-#[utoipa::path(get, path = "/v1/clinics",
+/// A page of a list as a JSON array, with `Link: <…>; rel="next"` (RFC 8288) naming the
+/// next page while there is one: the request's own query with `after` set to the cursor.
+fn paged<T: serde::Serialize>(uri: &Uri, page: Page<T>) -> Response {
+    let mut res = Json(page.items).into_response();
+    if let Some(after) = page.next_after {
+        let mut query: Vec<&str> = uri
+            .query()
+            .unwrap_or("")
+            .split('&')
+            .filter(|p| !p.is_empty() && !p.starts_with("after="))
+            .collect();
+        let cursor = format!("after={after}");
+        query.push(&cursor);
+        let link = format!("<{}?{}>; rel=\"next\"", uri.path(), query.join("&"));
+        if let Ok(v) = header::HeaderValue::from_str(&link) {
+            res.headers_mut().insert(header::LINK, v);
+        }
+    }
+    res
+}
+
+type Paged = Result<Response, RestError>;
+
+/// Every clinic for an operator, a clinic's own for its admin.
+#[utoipa::path(get, path = "/v1/clinics", params(ListQuery),
     responses((status = 200, body = Vec<Clinic>), (status = "4XX", body = ErrorBody)), security(("bearer" = [])))]
-async fn list_clinics(State(s): State<AppState>, Auth(c): Auth) -> R<Vec<Clinic>> {
-    Ok(Json(s.list_clinics(&c).await?))
+async fn list_clinics(
+    State(s): State<AppState>,
+    Auth(c): Auth,
+    uri: Uri,
+    Query(q): Query<ListQuery>,
+) -> Paged {
+    Ok(paged(&uri, s.list_clinics(&c, &q).await?))
 }
 
 #[utoipa::path(post, path = "/v1/clinics/{clinic_id}/keys", request_body = CreateKey,
@@ -242,14 +271,16 @@ async fn create_key(
     Ok(Json(s.create_key(&c, &id, b).await?))
 }
 
-#[utoipa::path(get, path = "/v1/clinics/{clinic_id}/keys", params(("clinic_id" = String, Path)),
+#[utoipa::path(get, path = "/v1/clinics/{clinic_id}/keys", params(("clinic_id" = String, Path), ListQuery),
     responses((status = 200, body = Vec<ApiKey>), (status = "4XX", body = ErrorBody)), security(("bearer" = [])))]
 async fn list_keys(
     State(s): State<AppState>,
     Auth(c): Auth,
     Path(id): Path<String>,
-) -> R<Vec<ApiKey>> {
-    Ok(Json(s.list_keys(&c, &id).await?))
+    uri: Uri,
+    Query(q): Query<ListQuery>,
+) -> Paged {
+    Ok(paged(&uri, s.list_keys(&c, &id, &q).await?))
 }
 
 // ---- patients ----
@@ -264,10 +295,15 @@ async fn create_patient(
     Ok(Json(s.create_patient(&c, b).await?))
 }
 
-#[utoipa::path(get, path = "/v1/patients",
+#[utoipa::path(get, path = "/v1/patients", params(PatientListQuery),
     responses((status = 200, body = Vec<Patient>), (status = "4XX", body = ErrorBody)), security(("bearer" = [])))]
-async fn list_patients(State(s): State<AppState>, Auth(c): Auth) -> R<Vec<Patient>> {
-    Ok(Json(s.list_patients(&c).await?))
+async fn list_patients(
+    State(s): State<AppState>,
+    Auth(c): Auth,
+    uri: Uri,
+    Query(q): Query<PatientListQuery>,
+) -> Paged {
+    Ok(paged(&uri, s.list_patients(&c, &q).await?))
 }
 
 #[utoipa::path(get, path = "/v1/patients/{patient_id}", params(("patient_id" = String, Path)),
@@ -317,25 +353,29 @@ async fn open_session(
     Ok(Json(s.open_session(&c, &id, b).await?))
 }
 
-#[utoipa::path(get, path = "/v1/patients/{patient_id}/sessions", params(("patient_id" = String, Path)),
+#[utoipa::path(get, path = "/v1/patients/{patient_id}/sessions", params(("patient_id" = String, Path), ListQuery),
     responses((status = 200, body = Vec<Session>), (status = "4XX", body = ErrorBody)), security(("bearer" = [])))]
 async fn list_sessions(
     State(s): State<AppState>,
     Auth(c): Auth,
     Path(id): Path<String>,
-) -> R<Vec<Session>> {
-    Ok(Json(s.list_sessions(&c, &id).await?))
+    uri: Uri,
+    Query(q): Query<ListQuery>,
+) -> Paged {
+    Ok(paged(&uri, s.list_sessions(&c, &id, &q).await?))
 }
 
 /// The patient's model versions, oldest first, each with its parent (the lineage).
-#[utoipa::path(get, path = "/v1/patients/{patient_id}/model-versions", params(("patient_id" = String, Path)),
+#[utoipa::path(get, path = "/v1/patients/{patient_id}/model-versions", params(("patient_id" = String, Path), ListQuery),
     responses((status = 200, body = Vec<ModelVersion>), (status = "4XX", body = ErrorBody)), security(("bearer" = [])))]
 async fn list_versions(
     State(s): State<AppState>,
     Auth(c): Auth,
     Path(id): Path<String>,
-) -> R<Vec<ModelVersion>> {
-    Ok(Json(s.list_versions(&c, &id).await?))
+    uri: Uri,
+    Query(q): Query<ListQuery>,
+) -> Paged {
+    Ok(paged(&uri, s.list_versions(&c, &id, &q).await?))
 }
 
 #[utoipa::path(get, path = "/v1/sessions/{session_id}", params(("session_id" = String, Path)),
@@ -501,10 +541,7 @@ async fn readyz(State(s): State<AppState>) -> Result<Json<Health>, RestError> {
     if s.is_draining() {
         return Err(ApiError::Unavailable("draining".into()).into());
     }
-    s.store
-        .ready()
-        .await
-        .map_err(|e| ApiError::Unavailable(format!("store not ready: {e}")))?;
+    s.ready().await?;
     Ok(Json(Health {
         status: "ready".into(),
     }))
@@ -513,7 +550,7 @@ async fn readyz(State(s): State<AppState>) -> Result<Json<Health>, RestError> {
 /// Prometheus metrics (text exposition format 0.0.4).
 #[utoipa::path(get, path = "/metrics", responses((status = 200, content_type = "text/plain", body = String)))]
 async fn metrics(State(s): State<AppState>) -> Response {
-    let mut res = s.metrics.render(s.store.dropped_records()).into_response();
+    let mut res = s.render_metrics().into_response();
     res.headers_mut().insert(
         header::CONTENT_TYPE,
         HeaderValue::from_static("text/plain; version=0.0.4"),

@@ -32,6 +32,13 @@ pub struct LoadtestArgs {
     /// Training targets of the one identification the sessions share.
     #[arg(long, default_value_t = 27)]
     pub targets: usize,
+    /// Identification jobs to run in the same server while the sessions stream: each a
+    /// new patient's first (full) identification of `--job-targets` targets, started
+    /// again when it ends; after the streams the running ones are waited for.
+    #[arg(long, default_value_t = 0)]
+    pub jobs: usize,
+    #[arg(long, default_value_t = 512)]
+    pub job_targets: usize,
     #[arg(long)]
     pub json: bool,
 }
@@ -67,6 +74,20 @@ fn http_json(
         status,
         serde_json::from_str(body).unwrap_or(serde_json::Value::Null),
     ))
+}
+
+/// [`http_json`] off the runtime's threads.
+async fn call_http(
+    http: SocketAddr,
+    key: &str,
+    method: &'static str,
+    path: String,
+    body: serde_json::Value,
+) -> Result<(u16, serde_json::Value), CliError> {
+    let key = key.to_string();
+    tokio::task::spawn_blocking(move || http_json(http, method, &path, &key, &body))
+        .await
+        .map_err(|e| CliError::Usage(e.to_string()))?
 }
 
 fn rss_kb(pid: u32) -> Option<u64> {
@@ -113,6 +134,12 @@ pub fn run(args: LoadtestArgs) -> Result<(), CliError> {
     if !(args.frame_ms >= 1.0 && args.frame_ms <= 100.0) {
         return Err(CliError::Usage("--frame-ms: in [1, 100]".into()));
     }
+    if args.jobs > 16 {
+        return Err(CliError::Usage("--jobs: at most 16".into()));
+    }
+    if !(8..=4096).contains(&args.job_targets) {
+        return Err(CliError::Usage("--job-targets: between 8 and 4096".into()));
+    }
     let dir = std::env::temp_dir().join(format!("fesarm-loadtest-{}", std::process::id()));
     std::fs::create_dir_all(&dir).map_err(|e| CliError::Usage(e.to_string()))?;
     let result = run_in(&args, &dir);
@@ -139,7 +166,7 @@ fn run_in(args: &LoadtestArgs, dir: &std::path::Path) -> Result<(), CliError> {
             .insert_key(
                 &crate::service::auth::new_id("key"),
                 &c.id,
-                "clinician",
+                crate::store::Role::Clinician,
                 &hash,
                 None,
                 "loadtest",
@@ -201,6 +228,15 @@ fn run_in(args: &LoadtestArgs, dir: &std::path::Path) -> Result<(), CliError> {
             g("rss_streaming_mb"),
             g("mb_per_session")
         );
+        if args.jobs > 0 {
+            println!(
+                "identification jobs beside the streams ({} targets): {} started, {} succeeded, durations s {}",
+                args.job_targets,
+                g("jobs_started"),
+                g("jobs_succeeded"),
+                g("job_durations_s")
+            );
+        }
         if let Some(e) = report["first_errors"].as_array().filter(|a| !a.is_empty()) {
             println!("first errors: {e:?}");
         }
@@ -223,12 +259,7 @@ async fn drive(
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
     let call = |method: &'static str, path: String, body: serde_json::Value| {
-        let key = key.to_string();
-        async move {
-            tokio::task::spawn_blocking(move || http_json(http, method, &path, &key, &body))
-                .await
-                .map_err(|e| CliError::Usage(e.to_string()))?
-        }
+        call_http(http, key, method, path, body)
     };
     let (s, p) = call(
         "POST",
@@ -310,6 +341,13 @@ async fn drive(
             }
         })
     };
+    let streaming = Arc::new(std::sync::atomic::AtomicBool::new(true));
+    let job_tasks: Vec<_> = (0..args.jobs)
+        .map(|k| {
+            let (key, streaming, targets) = (key.to_string(), streaming.clone(), args.job_targets);
+            tokio::spawn(async move { run_jobs(http, &key, k, targets, &streaming).await })
+        })
+        .collect();
     let mut tasks = Vec::new();
     for (i, sid) in sessions.iter().enumerate() {
         let (sid, key, channels, fs, frame_ms) = (
@@ -344,6 +382,19 @@ async fn drive(
         all.server_latency_us.extend(s.server_latency_us);
     }
     sampler.abort();
+    streaming.store(false, std::sync::atomic::Ordering::SeqCst);
+    let mut jobs = JobStats::default();
+    for t in job_tasks {
+        match t.await {
+            Ok(Ok(s)) => {
+                jobs.started += s.started;
+                jobs.succeeded += s.succeeded;
+                jobs.durations_s.extend(s.durations_s);
+            }
+            Ok(Err(e)) => all.errors.push(format!("identification jobs: {e}")),
+            Err(e) => all.errors.push(format!("identification jobs: {e}")),
+        }
+    }
     let rss_streaming = peak_rss.load(std::sync::atomic::Ordering::Relaxed);
     let expected = (frames as f64 * frame_len as f64 / fs_per_update(args.fs_hz)).round() as u64
         * args.sessions as u64;
@@ -366,8 +417,96 @@ async fn drive(
         "server_latency_max_us": lat.last().copied().unwrap_or(0),
         "rss_idle_mb": mb(rss_idle),
         "rss_streaming_mb": mb(rss_streaming),
+        "jobs": args.jobs,
+        "job_targets": args.job_targets,
+        "jobs_started": jobs.started,
+        "jobs_succeeded": jobs.succeeded,
+        "job_durations_s": jobs.durations_s,
         "mb_per_session": if args.sessions > 1 { ((mb(rss_streaming.saturating_sub(rss_idle)) / (args.sessions - 1) as f64) * 100.0).round() / 100.0 } else { 0.0 },
     }))
+}
+
+#[derive(Debug, Default)]
+struct JobStats {
+    started: usize,
+    succeeded: usize,
+    durations_s: Vec<f64>,
+}
+
+/// One job runner of `--jobs`: while the sessions stream, a new patient's first
+/// identification after another (a full protocol each time); the one running when the
+/// streams end is waited for, so that its duration is measured beside the load.
+async fn run_jobs(
+    http: SocketAddr,
+    key: &str,
+    runner: usize,
+    targets: usize,
+    streaming: &std::sync::atomic::AtomicBool,
+) -> Result<JobStats, CliError> {
+    let call = |method: &'static str, path: String, body: serde_json::Value| {
+        call_http(http, key, method, path, body)
+    };
+    let mut stats = JobStats::default();
+    while streaming.load(std::sync::atomic::Ordering::SeqCst) {
+        let name = format!("job-{runner}-{}", stats.started);
+        let (s, p) = call(
+            "POST",
+            "/v1/patients".into(),
+            serde_json::json!({"name": name}),
+        )
+        .await?;
+        if s != 200 {
+            return Err(CliError::Usage(format!(
+                "creating a job's patient: {s} {p}"
+            )));
+        }
+        let pid = p["id"].as_str().unwrap_or_default().to_string();
+        let t0 = Instant::now();
+        let (s, session) = call(
+            "POST",
+            format!("/v1/patients/{pid}/sessions"),
+            serde_json::json!({"identification": {"targets": targets, "held_out_per_axis": 2}}),
+        )
+        .await?;
+        if s != 200 {
+            return Err(CliError::Usage(format!(
+                "opening a job's session: {s} {session}"
+            )));
+        }
+        stats.started += 1;
+        let job = session["identification_job_id"]
+            .as_str()
+            .unwrap_or_default()
+            .to_string();
+        let status = loop {
+            tokio::time::sleep(Duration::from_millis(500)).await;
+            let (_, j) = call(
+                "GET",
+                format!("/v1/identifications/{job}"),
+                serde_json::Value::Null,
+            )
+            .await?;
+            match j["status"].as_str() {
+                Some("queued" | "running") => {}
+                Some(s) => break s.to_string(),
+                None => return Err(CliError::Usage(format!("identification: {j}"))),
+            }
+        };
+        if status == "succeeded" {
+            stats.succeeded += 1;
+            stats
+                .durations_s
+                .push((t0.elapsed().as_secs_f64() * 10.0).round() / 10.0);
+        }
+        let sid = session["id"].as_str().unwrap_or_default();
+        call(
+            "POST",
+            format!("/v1/sessions/{sid}/close"),
+            serde_json::json!({}),
+        )
+        .await?;
+    }
+    Ok(stats)
 }
 
 fn fs_per_update(fs_hz: f64) -> f64 {

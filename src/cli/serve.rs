@@ -65,7 +65,8 @@ pub enum AdminCommand {
         /// Clinic name.
         #[arg(long)]
         clinic: String,
-        /// admin, clinician or device.
+        /// operator (the platform: clinics and keys of every clinic; only this command
+        /// mints one), admin (its own clinic), clinician or device.
         #[arg(long)]
         role: String,
         /// For a device key: its session id.
@@ -142,9 +143,12 @@ pub fn serve(args: ServeArgs) -> Result<(), CliError> {
         grpc: args.grpc,
         options,
     };
-    runtime()?
-        .block_on(api::serve(cfg))
-        .map_err(CliError::Usage)
+    let rt = runtime()?;
+    let served = rt.block_on(api::serve(cfg));
+    // The drain cancelled every job; one still inside a GP fit (which cannot stop there)
+    // is abandoned here rather than awaited, so the process exits within the drain's 5 s.
+    rt.shutdown_timeout(std::time::Duration::from_millis(200));
+    served.map_err(CliError::Usage)
 }
 
 pub fn admin(cmd: AdminCommand) -> Result<(), CliError> {
@@ -158,7 +162,9 @@ pub fn admin(cmd: AdminCommand) -> Result<(), CliError> {
             key_from_env: key_var,
         } => {
             let role = Role::parse(&role).ok_or_else(|| {
-                CliError::Usage(format!("--role `{role}`: admin, clinician or device"))
+                CliError::Usage(format!(
+                    "--role `{role}`: operator, admin, clinician or device"
+                ))
             })?;
             if clinic.trim().is_empty() {
                 return Err(CliError::Usage("--clinic: a name is needed".into()));
@@ -182,7 +188,7 @@ pub fn admin(cmd: AdminCommand) -> Result<(), CliError> {
                             .map_err(err)?
                             .is_some_and(|c| c.id == k.clinic_id);
                         store.close().await;
-                        if !same_clinic || k.role != role.as_str() || k.session_id != session {
+                        if !same_clinic || k.role != role || k.session_id != session {
                             return Err(CliError::Usage(format!(
                                 "--key-from-env: the key is present already as key {} with \
                                  another clinic, role or session",
@@ -215,7 +221,7 @@ pub fn admin(cmd: AdminCommand) -> Result<(), CliError> {
                     .insert_key(
                         &auth::new_id("key"),
                         &c.id,
-                        role.as_str(),
+                        role,
                         &hash,
                         session.as_deref(),
                         &label,
@@ -250,10 +256,7 @@ pub fn admin(cmd: AdminCommand) -> Result<(), CliError> {
                 if given.is_some() {
                     eprintln!(
                         "stored the given {} key as key {} for clinic {} ({})",
-                        role.as_str(),
-                        k.id,
-                        clinic,
-                        c.id
+                        role, k.id, clinic, c.id
                     );
                     return Ok(());
                 }

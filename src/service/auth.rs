@@ -4,38 +4,7 @@
 
 use sha2::{Digest, Sha256};
 
-/// What a key may do.
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, utoipa::ToSchema,
-)]
-#[serde(rename_all = "snake_case")]
-pub enum Role {
-    /// Clinics and keys of every clinic; patients and sessions of its own clinic.
-    Admin,
-    /// Its clinic's patients, sessions, jobs and model versions.
-    Clinician,
-    /// Streaming (and reading) one session.
-    Device,
-}
-
-impl Role {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Role::Admin => "admin",
-            Role::Clinician => "clinician",
-            Role::Device => "device",
-        }
-    }
-
-    pub fn parse(s: &str) -> Option<Role> {
-        match s {
-            "admin" => Some(Role::Admin),
-            "clinician" => Some(Role::Clinician),
-            "device" => Some(Role::Device),
-            _ => None,
-        }
-    }
-}
+pub use crate::store::Role;
 
 /// The authenticated caller of a request.
 #[derive(Debug, Clone)]
@@ -48,7 +17,8 @@ pub struct Caller {
 }
 
 impl Caller {
-    /// Whether the caller may manage its clinic's patients and sessions.
+    /// Whether the caller may manage its clinic's patients and sessions (an operator
+    /// manages clinics and keys, not patients).
     pub fn is_staff(&self) -> bool {
         matches!(self.role, Role::Admin | Role::Clinician)
     }
@@ -58,7 +28,8 @@ impl Caller {
     pub fn may_use_session(&self, id: &str) -> bool {
         match self.role {
             Role::Device => self.session_id.as_deref() == Some(id),
-            _ => true,
+            Role::Operator => false,
+            Role::Admin | Role::Clinician => true,
         }
     }
 }

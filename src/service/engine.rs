@@ -584,6 +584,19 @@ impl<'a> Engine<'a> {
         self.lp.wrist_m()
     }
 
+    /// The goal minus the wrist (m) now, if there is a goal: what a stop reports as the
+    /// last known tracking error.
+    pub fn wrist_error_m(&self) -> Option<[f64; 3]> {
+        let goal = self.lp.goal()?;
+        let w = self.lp.wrist_m();
+        Some([0, 1, 2].map(|i| goal.wrist_m[i] - w[i]))
+    }
+
+    /// Session time as the proto defines it: EMG samples received / sample rate (s).
+    pub fn emg_time_s(&self) -> f64 {
+        self.samples as f64 / self.spec.emg.fs_hz
+    }
+
     pub fn q_rad(&self) -> &[f64] {
         self.lp.q_rad()
     }
@@ -747,7 +760,7 @@ impl<'a> Engine<'a> {
                 let wrist = self.lp.wrist_m();
                 out.push(ControlUpdate {
                     update_index: tick.update_index,
-                    t_s: tick.t_s,
+                    t_s: self.emg_time_s(),
                     commands: tick.commands,
                     u_applied: tick.u_applied,
                     wrist_m: wrist,

@@ -19,15 +19,12 @@
 
 use super::types::*;
 use super::{ApiError, Service, auth, not_found};
-use crate::control::ArmKnowledge;
-use crate::control::feasibility::{FeasibilitySettings, build_map};
-use crate::control::follower::{FollowerSettings, random_starts, reach};
 use crate::ident::gp::FitOptions;
 use crate::ident::identify::{self, IdentError, IdentSettings, Identified};
 use crate::ident::reident::{ReidentSettings, reidentify_cancellable};
 use crate::ident::targets::GridSpec;
 use crate::sim::Plant;
-use crate::store::{JobRow, NewVersion, ReachRow, now_rfc3339};
+use crate::store::{JobRow, JobStatus, NewVersion, ReachStatus, SessionStatus, now_rfc3339};
 use sha2::{Digest, Sha256};
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -37,7 +34,7 @@ use std::time::Duration;
 /// Progress of a job, for watchers (the gRPC progress stream).
 #[derive(Debug, Clone, PartialEq)]
 pub struct JobProgress {
-    pub status: String,
+    pub status: JobStatus,
     pub done: usize,
     pub total: usize,
     pub model_version_id: Option<String>,
@@ -53,15 +50,61 @@ pub(super) struct JobLive {
 
 pub(super) struct Jobs {
     pool: Arc<rayon::ThreadPool>,
-    slots: Arc<tokio::sync::Semaphore>,
+    pub(super) slots: Arc<tokio::sync::Semaphore>,
     live: Mutex<HashMap<String, Arc<JobLive>>>,
 }
 
+/// Streams before jobs (issue 20): the identification threads run at the lowest
+/// scheduling priority (nice 19), so that a control tick that becomes runnable takes the
+/// core from a GP fit at once instead of queueing behind it for a time slice. Linux
+/// gives each thread its own nice value; elsewhere, or if refused, the thread runs on as
+/// it is.
+fn lower_priority() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: gettid and setpriority take no pointers; they change only this thread's
+    // nice value.
+    unsafe {
+        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+        if libc::setpriority(libc::PRIO_PROCESS, tid, 19) != 0 {
+            tracing::warn!("could not lower the identification thread's priority");
+        }
+    }
+}
+
+/// How often a running job's progress is saved.
+const PROGRESS_EVERY: Duration = Duration::from_millis(250);
+
 impl Jobs {
+    /// The one job runner of identifications and reaching runs: `work` on the pool (its
+    /// threads at low priority; the runtime's threads only wait), `progress` every
+    /// [`PROGRESS_EVERY`] while it runs. A panic in `work` is an error, not a lost job.
+    pub(super) async fn run<T, F>(
+        &self,
+        work: impl FnOnce() -> T + Send + 'static,
+        mut progress: impl FnMut() -> F,
+    ) -> Result<T, String>
+    where
+        T: Send + 'static,
+        F: std::future::Future<Output = ()>,
+    {
+        let pool = self.pool.clone();
+        let mut handle = tokio::task::spawn_blocking(move || pool.install(work));
+        let mut tick = tokio::time::interval(PROGRESS_EVERY);
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        tick.tick().await;
+        loop {
+            tokio::select! {
+                done = &mut handle => return done.map_err(|e| format!("the job panicked: {e}")),
+                _ = tick.tick() => progress().await,
+            }
+        }
+    }
+
     pub(super) fn new(threads: usize) -> Result<Jobs, ApiError> {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads.max(1))
             .thread_name(|i| format!("ident-{i}"))
+            .start_handler(|_| lower_priority())
             .build()
             .map_err(|e| ApiError::Internal(format!("identification pool: {e}")))?;
         Ok(Jobs {
@@ -125,7 +168,10 @@ fn job_dto(j: JobRow) -> IdentJob {
     }
 }
 
-fn version_dto(v: crate::store::VersionRow, ident: Option<serde_json::Value>) -> ModelVersion {
+pub(super) fn version_dto(
+    v: crate::store::VersionRow,
+    ident: Option<serde_json::Value>,
+) -> ModelVersion {
     ModelVersion {
         metrics: serde_json::from_str(&v.metrics_json).unwrap_or(serde_json::Value::Null),
         id: v.id,
@@ -234,6 +280,56 @@ fn run_identification(
 }
 
 impl Service {
+    /// [`crate::store::Store::end_job`] where no caller can take the error: logged and
+    /// counted.
+    pub(super) async fn end_job_logged(&self, id: &str, status: JobStatus, why: &str) {
+        if let Err(e) = self.store.end_job(id, status, why).await {
+            tracing::error!(job = %id, error = %e, "ending the identification job failed");
+            self.metrics.store_error("end_job");
+        }
+    }
+
+    /// [`crate::store::Store::end_reach`], logged and counted on failure.
+    pub(super) async fn end_reach_logged(
+        &self,
+        id: &str,
+        status: ReachStatus,
+        result_json: Option<&str>,
+        error: Option<&str>,
+    ) {
+        if let Err(e) = self.store.end_reach(id, status, result_json, error).await {
+            tracing::error!(run = %id, error = %e, "ending the reaching run failed");
+            self.metrics.store_error("end_reach");
+        }
+    }
+
+    /// The drain: every identification job and reaching run that has not ended is
+    /// cancelled with `reason`, in the store first (so that a result finishing later
+    /// writes no version: `Store::complete_job` needs a running job), then through the
+    /// job's flag (checked before each target). A GP fit or a reaching run cannot stop
+    /// inside; its thread is abandoned when the process exits.
+    pub async fn cancel_all_work(&self, reason: &str) {
+        let (jobs, runs) = match self.store.active_work().await {
+            Ok(w) => w,
+            Err(e) => {
+                tracing::error!(error = %e, "listing the running jobs failed");
+                self.metrics.store_error("active_work");
+                return;
+            }
+        };
+        for id in &jobs {
+            self.end_job_logged(id, JobStatus::Cancelled, reason).await;
+            self.jobs.cancel(id);
+            self.metrics.ident_job_done(JobStatus::Cancelled);
+            tracing::warn!(job = %id, reason, "identification job cancelled");
+        }
+        for id in &runs {
+            self.end_reach_logged(id, ReachStatus::Cancelled, None, Some(reason))
+                .await;
+            tracing::warn!(run = %id, reason, "reaching run cancelled");
+        }
+    }
+
     pub async fn start_identification(
         self: &Arc<Self>,
         caller: &super::auth::Caller,
@@ -246,7 +342,7 @@ impl Service {
             return Err(ApiError::Unavailable("the server is shutting down".into()));
         }
         let row = self.session_row(caller, session_id).await?;
-        if row.status == "closed" || row.status == "faulted" {
+        if matches!(row.status, SessionStatus::Closed | SessionStatus::Faulted) {
             return Err(ApiError::Precondition(format!(
                 "session `{session_id}` is {}",
                 row.status
@@ -257,7 +353,7 @@ impl Service {
             .jobs_of_session(session_id)
             .await?
             .iter()
-            .any(|j| matches!(j.status.as_str(), "queued" | "running"))
+            .any(|j| j.status.is_active())
         {
             return Err(ApiError::Conflict(format!(
                 "session `{session_id}` already has an identification job running"
@@ -295,7 +391,7 @@ impl Service {
             clinic_id: caller.clinic_id.clone(),
             session_id: session_id.into(),
             patient_id: row.patient_id.clone(),
-            status: "queued".into(),
+            status: JobStatus::Queued,
             protocol: protocol.into(),
             reason,
             parent_version_id: parent.as_ref().map(|p| p.id.clone()),
@@ -322,7 +418,7 @@ impl Service {
         };
         let arm = self.session_arm(&patient, &row).await?;
         let (progress, _) = tokio::sync::watch::channel(JobProgress {
-            status: "queued".into(),
+            status: JobStatus::Queued,
             done: 0,
             total: 0,
             model_version_id: None,
@@ -345,10 +441,10 @@ impl Service {
         let parent_id = job.parent_version_id.clone();
         let ordinal = row.ordinal;
         tokio::spawn(async move {
-            let finish = |status: &str, version: Option<String>, error: Option<String>| {
+            let finish = |status: JobStatus, version: Option<String>, error: Option<String>| {
                 let p = live.progress.borrow().clone();
                 live.progress.send_replace(JobProgress {
-                    status: status.into(),
+                    status,
                     model_version_id: version,
                     error,
                     ..p
@@ -361,7 +457,7 @@ impl Service {
                 Ok(true) => {}
                 _ => {
                     finish(
-                        "cancelled",
+                        JobStatus::Cancelled,
                         None,
                         Some("cancelled before it started".into()),
                     );
@@ -372,61 +468,57 @@ impl Service {
                 .metrics
                 .ident_jobs_running
                 .fetch_add(1, Ordering::Relaxed);
-            live.progress.send_modify(|p| p.status = "running".into());
-            let finished = Arc::new(AtomicBool::new(false));
-            let poller = {
-                let (service, live, finished, job_id) = (
-                    service.clone(),
-                    live.clone(),
-                    finished.clone(),
-                    job_id.clone(),
-                );
-                tokio::spawn(async move {
-                    let mut last = (usize::MAX, usize::MAX);
-                    while !finished.load(Ordering::SeqCst) {
-                        tokio::time::sleep(Duration::from_millis(250)).await;
-                        let now = (
-                            live.done.load(Ordering::Relaxed),
-                            live.total.load(Ordering::Relaxed),
-                        );
-                        if now != last {
-                            last = now;
-                            let _ = service.store.job_progress(&job_id, now.0, now.1).await;
-                            live.progress.send_modify(|p| {
-                                p.done = now.0;
-                                p.total = now.1;
-                            });
+            live.progress.send_modify(|p| p.status = JobStatus::Running);
+            let progress = {
+                let (service, live, job_id) = (service.clone(), live.clone(), job_id.clone());
+                let mut last = (usize::MAX, usize::MAX);
+                move || {
+                    let now = (
+                        live.done.load(Ordering::Relaxed),
+                        live.total.load(Ordering::Relaxed),
+                    );
+                    let changed = std::mem::replace(&mut last, now) != now;
+                    let (service, live, job_id) = (service.clone(), live.clone(), job_id.clone());
+                    async move {
+                        if !changed {
+                            return;
                         }
+                        if let Err(e) = service.store.job_progress(&job_id, now.0, now.1).await {
+                            tracing::warn!(job = %job_id, error = %e, "saving the job's progress failed");
+                            service.metrics.store_error("job_progress");
+                        }
+                        live.progress.send_modify(|p| {
+                            p.done = now.0;
+                            p.total = now.1;
+                        });
                     }
-                })
+                }
             };
-            let pool = service.jobs.pool.clone();
             let plant = arm.plant.clone();
             let live2 = live.clone();
             let settings2 = settings.clone();
             // Err((cancelled, why)).
-            let result = tokio::task::spawn_blocking(move || {
-                pool.install(|| {
-                    run_identification(
-                        &plant,
-                        &groups,
-                        &settings2,
-                        parent_ident.as_deref(),
-                        ordinal,
-                        &live2,
-                    )
-                })
-            })
-            .await
-            .map_err(|e| (false, format!("the job panicked: {e}")))
-            .and_then(|r| r.map_err(|e| (matches!(e, IdentError::Cancelled), e.to_string())));
+            let work = move || {
+                run_identification(
+                    &plant,
+                    &groups,
+                    &settings2,
+                    parent_ident.as_deref(),
+                    ordinal,
+                    &live2,
+                )
+            };
+            let result = service
+                .jobs
+                .run(work, progress)
+                .await
+                .map_err(|e| (false, e))
+                .and_then(|r| r.map_err(|e| (matches!(e, IdentError::Cancelled), e.to_string())));
             // The work has ended (the gauge counts jobs using the pool).
             service
                 .metrics
                 .ident_jobs_running
                 .fetch_sub(1, Ordering::Relaxed);
-            finished.store(true, Ordering::SeqCst);
-            let _ = poller.await;
             match result {
                 Ok(outcome) => {
                     let id = outcome.identified;
@@ -457,40 +549,55 @@ impl Service {
                     match service.store.complete_job(&version).await {
                         Ok(true) => {
                             tracing::info!(job = %job_id, model_version = %version.id, "identification succeeded");
-                            service.metrics.ident_job_done("succeeded");
-                            if let Some(h) = service.handle(&session) {
+                            service.metrics.ident_job_done(JobStatus::Succeeded);
+                            let open = service.handle(&session).unwrap_or_else(|e| {
+                                tracing::error!(session = %session, error = %e, "the new model cannot reach the session");
+                                None
+                            });
+                            if let Some(h) = open {
                                 if let Ok(mut g) = h.model_version_id.lock() {
                                     *g = Some(version.id.clone());
                                 }
-                                let _ =
+                                let sent =
                                     h.tx.send(super::session::Msg::SetModel {
                                         version_id: version.id.clone(),
                                         ident: Arc::new(id),
                                     })
                                     .await;
+                                if sent.is_err() {
+                                    // The session closed meanwhile: the version is stored
+                                    // and a new session will use it.
+                                    tracing::warn!(session = %session, "the session ended before its new model arrived");
+                                }
                             }
                             live.progress.send_modify(|p| p.done = p.total);
-                            finish("succeeded", Some(version.id), None);
+                            finish(JobStatus::Succeeded, Some(version.id), None);
                         }
                         Ok(false) => {
-                            service.metrics.ident_job_done("cancelled");
-                            finish("cancelled", None, Some("cancelled".into()));
+                            service.metrics.ident_job_done(JobStatus::Cancelled);
+                            finish(JobStatus::Cancelled, None, Some("cancelled".into()));
                         }
                         Err(e) => {
                             let why = format!("storing the result failed: {e}");
-                            let _ = service.store.end_job(&job_id, "failed", &why).await;
-                            service.metrics.ident_job_done("failed");
-                            finish("failed", None, Some(why));
+                            service
+                                .end_job_logged(&job_id, JobStatus::Failed, &why)
+                                .await;
+                            service.metrics.ident_job_done(JobStatus::Failed);
+                            finish(JobStatus::Failed, None, Some(why));
                         }
                     }
                 }
                 Err((cancelled, why)) => {
                     let cancelled = cancelled || live.cancelled.load(Ordering::SeqCst);
-                    let status = if cancelled { "cancelled" } else { "failed" };
+                    let status = if cancelled {
+                        JobStatus::Cancelled
+                    } else {
+                        JobStatus::Failed
+                    };
                     if !cancelled {
                         tracing::warn!(job = %job_id, error = %why, "identification failed");
                     }
-                    let _ = service.store.end_job(&job_id, status, &why).await;
+                    service.end_job_logged(&job_id, status, &why).await;
                     service.metrics.ident_job_done(status);
                     finish(status, None, Some(why));
                 }
@@ -515,7 +622,7 @@ impl Service {
             .ok_or_else(|| not_found("identification job", id))?;
         let mut dto = job_dto(j);
         if let Some(l) = self.jobs.get(id) {
-            if dto.status == "running" {
+            if dto.status == JobStatus::Running {
                 dto.progress_done = l.done.load(Ordering::Relaxed) as i64;
                 dto.progress_total = l.total.load(Ordering::Relaxed) as i64;
             }
@@ -539,7 +646,7 @@ impl Service {
         id: &str,
     ) -> Result<IdentJob, ApiError> {
         let j = self.get_job(caller, id).await?;
-        if !matches!(j.status.as_str(), "queued" | "running") {
+        if !j.status.is_active() {
             return Err(ApiError::Precondition(format!(
                 "job `{id}` has already ended ({})",
                 j.status
@@ -549,337 +656,12 @@ impl Service {
         self.store
             .end_job(
                 id,
-                "cancelled",
+                JobStatus::Cancelled,
                 &format!("cancelled by key {}", caller.key_id),
             )
             .await?;
         self.audit(caller, "identification.cancel", id, serde_json::json!({}))
             .await;
         self.get_job(caller, id).await
-    }
-
-    // ---- model versions ----
-
-    pub async fn list_versions(
-        &self,
-        caller: &super::auth::Caller,
-        patient_id: &str,
-    ) -> Result<Vec<ModelVersion>, ApiError> {
-        Self::require_staff(caller)?;
-        self.patient_row(caller, patient_id).await?;
-        Ok(self
-            .store
-            .versions_of(&caller.clinic_id, patient_id)
-            .await?
-            .into_iter()
-            .map(|v| version_dto(v, None))
-            .collect())
-    }
-
-    pub async fn get_version(
-        &self,
-        caller: &super::auth::Caller,
-        id: &str,
-        include_ident: bool,
-    ) -> Result<ModelVersion, ApiError> {
-        let v = self
-            .store
-            .version(&caller.clinic_id, id)
-            .await?
-            .ok_or_else(|| not_found("model version", id))?;
-        if caller.role == super::auth::Role::Device {
-            // A device may read the version its own session uses.
-            let ok = match &caller.session_id {
-                Some(s) => self.handle(s).and_then(|h| h.model_version()).as_deref() == Some(id),
-                None => false,
-            };
-            if !ok {
-                return Err(not_found("model version", id));
-            }
-        }
-        let ident = if include_ident {
-            let json = self.store.version_ident_json(id).await?.unwrap_or_default();
-            Some(serde_json::from_str(&json).map_err(|e| super::corrupt("ident_json", e))?)
-        } else {
-            None
-        };
-        Ok(version_dto(v, ident))
-    }
-
-    pub async fn compare_versions(
-        &self,
-        caller: &super::auth::Caller,
-        a: &str,
-        b: &str,
-    ) -> Result<ModelComparison, ApiError> {
-        Self::require_staff(caller)?;
-        let va = self
-            .store
-            .version(&caller.clinic_id, a)
-            .await?
-            .ok_or_else(|| not_found("model version", a))?;
-        let vb = self
-            .store
-            .version(&caller.clinic_id, b)
-            .await?
-            .ok_or_else(|| not_found("model version", b))?;
-        if va.patient_id != vb.patient_id {
-            return Err(ApiError::invalid(
-                "b",
-                "the two versions belong to different patients",
-            ));
-        }
-        let all = self
-            .store
-            .versions_of(&caller.clinic_id, &va.patient_id)
-            .await?;
-        let parent: HashMap<&str, Option<&str>> = all
-            .iter()
-            .map(|v| (v.id.as_str(), v.parent_version_id.as_deref()))
-            .collect();
-        let descends = |from: &str, to: &str| {
-            let mut cur = Some(from);
-            while let Some(c) = cur {
-                if c == to {
-                    return true;
-                }
-                cur = parent.get(c).copied().flatten();
-            }
-            false
-        };
-        let related = descends(b, a) || descends(a, b);
-        let ia = self.load_ident(a).await?;
-        let ib = self.load_ident(b).await?;
-        let (held_out, diffs) = tokio::task::spawn_blocking(move || -> Result<_, String> {
-            let (pa, ma) = ia.torque_models().map_err(|e| e.to_string())?;
-            let (pb, mb) = ib.torque_models().map_err(|e| e.to_string())?;
-            let configs: Vec<[f64; 5]> = ia.data.training.iter().filter(|s| s.flag.is_none()).map(|s| s.config_rad).collect();
-            let rms = |x: &crate::ident::gp::TorqueModel, y: &crate::ident::gp::TorqueModel| {
-                let mut s = 0.0;
-                for c in &configs {
-                    let (p, q) = (x.predict_mean(c), y.predict_mean(c));
-                    s += (0..4).map(|k| (p[k] - q[k]).powi(2)).sum::<f64>();
-                }
-                (s / (configs.len().max(1) * 4) as f64).sqrt()
-            };
-            let mut diffs = serde_json::Map::new();
-            diffs.insert("passive".into(), rms(&pa, &pb).into());
-            for ((g, x), y) in ia.groups.iter().zip(&ma).zip(&mb) {
-                diffs.insert(g.name.clone(), rms(x, y).into());
-            }
-            let mut held = serde_json::Map::new();
-            for (k, v) in &ia.validation {
-                held.insert(k.clone(), serde_json::json!({"a": v.semiparametric, "b": ib.validation.get(k).map(|w| w.semiparametric)}));
-            }
-            Ok((serde_json::Value::Object(held), serde_json::Value::Object(diffs)))
-        })
-        .await
-        .map_err(|e| ApiError::Internal(e.to_string()))?
-        .map_err(ApiError::Internal)?;
-        Ok(ModelComparison {
-            a: a.into(),
-            b: b.into(),
-            related,
-            held_out_error: held_out,
-            prediction_rms_diff_nm: diffs,
-        })
-    }
-
-    // ---- reaching runs ----
-
-    pub async fn start_reach(
-        self: &Arc<Self>,
-        caller: &super::auth::Caller,
-        session_id: &str,
-        req: StartReach,
-    ) -> Result<ReachRun, ApiError> {
-        Self::require_staff(caller)?;
-        if req.to_m.iter().any(|v| !v.is_finite() || v.abs() > 2.0) {
-            return Err(ApiError::invalid(
-                "to_m",
-                "needs 3 finite values within ±2 m",
-            ));
-        }
-        if let Some(f) = req.from_m {
-            if f.iter().any(|v| !v.is_finite() || v.abs() > 2.0) {
-                return Err(ApiError::invalid(
-                    "from_m",
-                    "needs 3 finite values within ±2 m",
-                ));
-            }
-        }
-        let counts = req.feasibility_counts.unwrap_or([6, 5, 4]);
-        if counts.contains(&0) || counts.iter().product::<usize>() > 2000 {
-            return Err(ApiError::invalid(
-                "feasibility_counts",
-                "each ≥ 1, at most 2000 points",
-            ));
-        }
-        let min_d = req.min_distance_m.unwrap_or(0.0);
-        // Positions are within ±2 m and an arm's reach is well under 1 m, so a start 2 m
-        // from the target cannot exist; refuse it before the feasibility map is built.
-        if !(0.0..=2.0).contains(&min_d) {
-            return Err(ApiError::invalid("min_distance_m", "must be in [0, 2] m"));
-        }
-        let h = self.live_session(caller, session_id).await?;
-        let version = h
-            .model_version()
-            .ok_or_else(|| ApiError::Precondition("the session has no model version yet".into()))?;
-        let row = self.session_row(caller, session_id).await?;
-        let patient = self.patient_row(caller, &row.patient_id).await?;
-        let run = ReachRow {
-            id: auth::new_id("rch"),
-            clinic_id: caller.clinic_id.clone(),
-            session_id: session_id.into(),
-            model_version_id: version.clone(),
-            status: "running".into(),
-            request_json: serde_json::json!({"to_m": req.to_m, "from_m": req.from_m, "seed": req.seed, "min_distance_m": min_d, "feasibility_counts": counts}).to_string(),
-            phase: "queued".into(),
-            progress_done: 0,
-            progress_total: 0,
-            result_json: None,
-            error: None,
-            created_at: now_rfc3339(),
-            finished_at: None,
-        };
-        self.store.insert_reach(&run).await?;
-        self.audit(
-            caller,
-            "reach.start",
-            &run.id,
-            serde_json::json!({"session_id": session_id}),
-        )
-        .await;
-        let ident = self.load_ident(&version).await?;
-        let arm = self.session_arm(&patient, &row).await?;
-        let service = self.clone();
-        let run_id = run.id.clone();
-        tokio::spawn(async move {
-            let Ok(_permit) = service.jobs.slots.clone().acquire_owned().await else {
-                return;
-            };
-            let done = Arc::new((AtomicUsize::new(0), AtomicUsize::new(0)));
-            let finished = Arc::new(AtomicBool::new(false));
-            let poller = {
-                let (service, done, finished, run_id) = (
-                    service.clone(),
-                    done.clone(),
-                    finished.clone(),
-                    run_id.clone(),
-                );
-                tokio::spawn(async move {
-                    while !finished.load(Ordering::SeqCst) {
-                        tokio::time::sleep(Duration::from_millis(250)).await;
-                        let _ = service
-                            .store
-                            .reach_progress(
-                                &run_id,
-                                "feasibility map",
-                                done.0.load(Ordering::Relaxed),
-                                done.1.load(Ordering::Relaxed),
-                            )
-                            .await;
-                    }
-                })
-            };
-            let pool = service.jobs.pool.clone();
-            let d2 = done.clone();
-            let result = tokio::task::spawn_blocking(move || {
-                pool.install(|| -> Result<serde_json::Value, String> {
-                    let plant = &arm.plant;
-                    let knowledge = ArmKnowledge::new(&ident, plant).map_err(|e| e.to_string())?;
-                    let mut settings = FeasibilitySettings::default();
-                    settings.grid.counts = counts;
-                    let map = build_map(plant, &ident, &knowledge, &settings, &|a, b| {
-                        d2.0.store(a, Ordering::Relaxed);
-                        d2.1.store(b, Ordering::Relaxed);
-                    })
-                    .map_err(|e| e.to_string())?;
-                    let follower = FollowerSettings::default();
-                    let start = match req.from_m {
-                        Some(p) => {
-                            let (indices, set) = map.feasible_set().map_err(|e| e.to_string())?;
-                            let (k, _) = set.nearest(p).map_err(|e| e.to_string())?;
-                            indices[k]
-                        }
-                        None => random_starts(
-                            &map,
-                            req.to_m,
-                            min_d,
-                            1,
-                            req.seed.unwrap_or(1),
-                            &follower.path,
-                        )
-                        .map_err(|e| e.to_string())?[0],
-                    };
-                    let r = reach(plant, &knowledge, &map, start, req.to_m, &follower)
-                        .map_err(|e| e.to_string())?;
-                    Ok(serde_json::json!({
-                        "feasible_points": map.feasible().count(),
-                        "map_points": map.points.len(),
-                        "final_error_m": r.final_error_m,
-                        "path_rms_error_m": r.path_rms_error_m,
-                        "time_to_target_s": r.time_to_target_s,
-                        "success": r.success,
-                        "fault": r.fault,
-                        "duration_s": r.duration_s,
-                        "stimulation_s": r.stimulation_s,
-                        "max_du": r.max_du,
-                        "start_m": r.start_m,
-                        "target_m": r.target_m,
-                        "waypoints_m": r.waypoints_m,
-                        "trace": r.trace,
-                    }))
-                })
-            })
-            .await
-            .unwrap_or_else(|e| Err(format!("the run panicked: {e}")));
-            finished.store(true, Ordering::SeqCst);
-            let _ = poller.await;
-            let _ = match result {
-                Ok(v) => {
-                    service
-                        .store
-                        .end_reach(&run_id, "succeeded", Some(&v.to_string()), None)
-                        .await
-                }
-                Err(e) => {
-                    service
-                        .store
-                        .end_reach(&run_id, "failed", None, Some(&e))
-                        .await
-                }
-            };
-        });
-        self.get_reach(caller, &run.id).await
-    }
-
-    pub async fn get_reach(
-        &self,
-        caller: &super::auth::Caller,
-        id: &str,
-    ) -> Result<ReachRun, ApiError> {
-        Self::require_staff(caller)?;
-        let r = self
-            .store
-            .reach(&caller.clinic_id, id)
-            .await?
-            .ok_or_else(|| not_found("reaching run", id))?;
-        Ok(ReachRun {
-            result: r
-                .result_json
-                .as_deref()
-                .and_then(|s| serde_json::from_str(s).ok()),
-            id: r.id,
-            session_id: r.session_id,
-            model_version_id: r.model_version_id,
-            status: r.status,
-            phase: r.phase,
-            progress_done: r.progress_done,
-            progress_total: r.progress_total,
-            error: r.error,
-            created_at: r.created_at,
-            finished_at: r.finished_at,
-        })
     }
 }

@@ -71,6 +71,8 @@ pub struct Metrics {
     pub faults: AtomicU64,
     /// Faults that could not be written to the store.
     pub fault_writes_failed: AtomicU64,
+    /// Other store writes that failed, by operation (each is also logged).
+    store_errors: Mutex<BTreeMap<&'static str, u64>>,
 }
 
 impl Metrics {
@@ -98,9 +100,16 @@ impl Metrics {
         }
     }
 
-    pub fn ident_job_done(&self, status: &str) {
+    pub fn ident_job_done(&self, status: crate::store::JobStatus) {
         if let Ok(mut m) = self.ident_jobs_done.lock() {
-            *m.entry(status.into()).or_default() += 1;
+            *m.entry(status.as_str().into()).or_default() += 1;
+        }
+    }
+
+    /// A failed store write that the caller could not return as an error.
+    pub fn store_error(&self, operation: &'static str) {
+        if let Ok(mut m) = self.store_errors.lock() {
+            *m.entry(operation).or_default() += 1;
         }
     }
 
@@ -220,6 +229,19 @@ impl Metrics {
         if let Ok(m) = self.ident_jobs_done.lock() {
             for (status, n) in m.iter() {
                 let _ = writeln!(out, "fesarm_ident_jobs_total{{status=\"{status}\"}} {n}");
+            }
+        }
+        let _ = writeln!(
+            out,
+            "# HELP fesarm_store_errors_total Store writes that failed in the background, by operation."
+        );
+        let _ = writeln!(out, "# TYPE fesarm_store_errors_total counter");
+        if let Ok(m) = self.store_errors.lock() {
+            for (operation, n) in m.iter() {
+                let _ = writeln!(
+                    out,
+                    "fesarm_store_errors_total{{operation=\"{operation}\"}} {n}"
+                );
             }
         }
         out

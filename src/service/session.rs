@@ -17,7 +17,7 @@ use crate::control::ArmKnowledge;
 use crate::ident::identify::Identified;
 use crate::sim::Plant;
 use crate::stim::{Recruitment, SafetyLimits, StimCommand};
-use crate::store::{LogRecord, StimulationRow, Store, TelemetryRow};
+use crate::store::{LogRecord, SessionStatus, StimulationRow, Store, TelemetryRow};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Instant;
@@ -68,9 +68,12 @@ impl StopReason {
 
 #[derive(Debug, Clone)]
 pub struct Stopped {
+    /// Session time of the stop: EMG samples received / sample rate (s).
     pub t_s: f64,
     pub updates: u64,
     pub commands: Vec<StimCommand>,
+    /// The last known tracking error (goal − wrist, m), if there is a goal.
+    pub wrist_error_m: Option<[f64; 3]>,
 }
 
 pub enum Msg {
@@ -109,13 +112,48 @@ pub enum Msg {
     },
 }
 
-/// Stream counters of a session (shared by the stream handlers and the summaries).
+/// Stream counters of a session (shared by the stream handlers, the summaries and the
+/// actor, which saves them with the simulator's state).
 #[derive(Debug, Default)]
 pub struct Counters {
     pub frames_accepted: AtomicU64,
     pub frames_duplicate: AtomicU64,
     pub frames_out_of_order: AtomicU64,
     pub stalls: AtomicU64,
+}
+
+/// [`Counters`] as stored (`sessions.counters_json`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SavedCounters {
+    pub frames_accepted: u64,
+    pub frames_duplicate: u64,
+    pub frames_out_of_order: u64,
+    pub stalls: u64,
+}
+
+impl Counters {
+    pub fn saved(&self) -> SavedCounters {
+        SavedCounters {
+            frames_accepted: self.frames_accepted.load(Ordering::Relaxed),
+            frames_duplicate: self.frames_duplicate.load(Ordering::Relaxed),
+            frames_out_of_order: self.frames_out_of_order.load(Ordering::Relaxed),
+            stalls: self.stalls.load(Ordering::Relaxed),
+        }
+    }
+
+    pub fn restored(saved: SavedCounters) -> Counters {
+        Counters {
+            frames_accepted: AtomicU64::new(saved.frames_accepted),
+            frames_duplicate: AtomicU64::new(saved.frames_duplicate),
+            frames_out_of_order: AtomicU64::new(saved.frames_out_of_order),
+            stalls: AtomicU64::new(saved.stalls),
+        }
+    }
+
+    pub fn to_json(&self) -> String {
+        serde_json::to_string(&self.saved()).unwrap_or_default()
+    }
 }
 
 /// The registry's handle of a live session.
@@ -125,7 +163,7 @@ pub struct SessionHandle {
     pub patient_id: String,
     pub tx: mpsc::Sender<Msg>,
     pub streaming: AtomicBool,
-    pub counters: Counters,
+    pub counters: Arc<Counters>,
     pub model_version_id: std::sync::Mutex<Option<String>>,
     pub spec: Arc<EngineSpec>,
 }
@@ -143,6 +181,7 @@ pub struct ActorInit {
     pub model: Option<(String, Arc<Identified>)>,
     pub state: Option<EngineState>,
     pub fault: Option<String>,
+    pub counters: Arc<Counters>,
     pub store: Store,
     pub metrics: Arc<Metrics>,
     pub runtime: tokio::runtime::Handle,
@@ -157,17 +196,20 @@ pub fn spawn(init: ActorInit) -> std::io::Result<mpsc::Sender<Msg>> {
     std::thread::Builder::new()
         .name(format!("session-{}", init.session_id))
         .stack_size(1 << 20)
-        .spawn(move || run(init, rx))?;
+        .spawn(move || run_guarded(init, rx))?;
     Ok(tx)
 }
 
 fn save_state(init: &ActorInit, state: &EngineState) {
     let store = init.store.clone();
+    let metrics = init.metrics.clone();
     let id = init.session_id.clone();
     let json = serde_json::to_string(state).unwrap_or_default();
+    let counters = init.counters.to_json();
     init.runtime.spawn(async move {
-        if let Err(e) = store.set_session_state(&id, &json).await {
+        if let Err(e) = store.set_session_state(&id, &json, &counters).await {
             tracing::error!(session = %id, error = %e, "saving the session state failed");
+            metrics.store_error("set_session_state");
         }
     });
 }
@@ -188,25 +230,65 @@ const FAULT_WRITE_ATTEMPTS: usize = 3;
 /// 19): a fault that is not on disk could be forgotten by a restart. The actor's thread
 /// is not a runtime thread, so it can wait for the write.
 fn record_fault(init: &ActorInit, why: &str) {
-    tracing::error!(session = %init.session_id, fault = %why, "session faulted: stimulation stopped");
-    init.metrics.faults.fetch_add(1, Ordering::Relaxed);
-    for attempt in 1..=FAULT_WRITE_ATTEMPTS {
-        let written = init.runtime.block_on(init.store.set_session_status(
-            &init.session_id,
-            "faulted",
-            Some(why),
-        ));
-        match written {
-            Ok(()) => return,
-            Err(e) => {
-                tracing::error!(session = %init.session_id, attempt, error = %e, "writing the session's fault failed");
-                std::thread::sleep(std::time::Duration::from_millis(50 * attempt as u64));
-            }
+    FaultWriter::of(init).write(why);
+}
+
+/// What writing a fault needs, kept apart from the actor's state so that a panic that
+/// unwinds through the actor can still be written.
+struct FaultWriter {
+    session_id: String,
+    store: Store,
+    metrics: Arc<Metrics>,
+    runtime: tokio::runtime::Handle,
+}
+
+impl FaultWriter {
+    fn of(init: &ActorInit) -> FaultWriter {
+        FaultWriter {
+            session_id: init.session_id.clone(),
+            store: init.store.clone(),
+            metrics: init.metrics.clone(),
+            runtime: init.runtime.clone(),
         }
     }
-    init.metrics
-        .fault_writes_failed
-        .fetch_add(1, Ordering::Relaxed);
+
+    fn write(&self, why: &str) {
+        tracing::error!(session = %self.session_id, fault = %why, "session faulted: stimulation stopped");
+        self.metrics.faults.fetch_add(1, Ordering::Relaxed);
+        for attempt in 1..=FAULT_WRITE_ATTEMPTS {
+            let written = self.runtime.block_on(self.store.set_session_status(
+                &self.session_id,
+                SessionStatus::Faulted,
+                Some(why),
+            ));
+            match written {
+                Ok(()) => return,
+                Err(e) => {
+                    tracing::error!(session = %self.session_id, attempt, error = %e, "writing the session's fault failed");
+                    std::thread::sleep(std::time::Duration::from_millis(50 * attempt as u64));
+                }
+            }
+        }
+        self.metrics
+            .fault_writes_failed
+            .fetch_add(1, Ordering::Relaxed);
+    }
+}
+
+/// The actor's body: a panic inside it ends the thread (its channel closes, so nothing
+/// more is commanded; the streams send every channel off) and faults the session with
+/// the panic's message as the reason.
+fn run_guarded(init: ActorInit, rx: mpsc::Receiver<Msg>) {
+    let faults = FaultWriter::of(&init);
+    let ran = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run(init, rx)));
+    if let Err(payload) = ran {
+        let message = payload
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| payload.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "no message".into());
+        faults.write(&format!("the session's thread panicked: {message}"));
+    }
 }
 
 fn summary(engine: &Engine) -> LiveSummary {
@@ -323,9 +405,10 @@ fn run(mut init: ActorInit, mut rx: mpsc::Receiver<Msg>) {
                     tracing::warn!(session = %init.session_id, reason = reason.as_str(), t_s = engine.t_s(), "stimulation stopped");
                     save_state(&init, &engine.state());
                     let _ = reply.send(Stopped {
-                        t_s: engine.t_s(),
+                        t_s: engine.emg_time_s(),
                         updates: engine.updates(),
                         commands,
+                        wrist_error_m: engine.wrist_error_m(),
                     });
                 }
                 Msg::Step {
@@ -411,6 +494,7 @@ fn serve_faulted(mut rx: mpsc::Receiver<Msg>, fault: String) {
                     t_s: 0.0,
                     updates: 0,
                     commands: Vec::new(),
+                    wrist_error_m: None,
                 });
             }
             Msg::Summary { reply } => {

@@ -5,6 +5,7 @@
 use super::auth::Role;
 use super::engine::EmgSetup;
 use crate::stim::{ChannelRecruitment, SafetyLimits, StimCommand};
+use crate::store::{JobStatus, ReachStatus, SessionStatus};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
@@ -141,6 +142,8 @@ pub struct Patient {
     pub emg: EmgSetup,
     pub created_at: String,
     pub updated_at: String,
+    /// When the patient was archived: then read-only (no changes, no new sessions).
+    pub archived_at: Option<String>,
 }
 
 /// Protocol options of an identification.
@@ -208,7 +211,7 @@ pub struct Session {
     pub id: String,
     pub patient_id: String,
     pub ordinal: i64,
-    pub status: String,
+    pub status: SessionStatus,
     pub model_version_id: Option<String>,
     pub identification_job_id: Option<String>,
     pub fault: Option<String>,
@@ -237,7 +240,7 @@ pub struct IdentJob {
     pub id: String,
     pub session_id: String,
     pub patient_id: String,
-    pub status: String,
+    pub status: JobStatus,
     pub protocol: String,
     pub reason: String,
     pub parent_version_id: Option<String>,
@@ -310,7 +313,7 @@ pub struct ReachRun {
     pub id: String,
     pub session_id: String,
     pub model_version_id: String,
-    pub status: String,
+    pub status: ReachStatus,
     pub phase: String,
     pub progress_done: i64,
     pub progress_total: i64,
@@ -428,4 +431,75 @@ pub struct VersionQuery {
 #[derive(Debug, Serialize, ToSchema)]
 pub struct Health {
     pub status: String,
+}
+
+/// The page of a list endpoint: `limit` rows after the row whose id is `after`.
+#[derive(Debug, Default, Deserialize, utoipa::IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct ListQuery {
+    /// At most this many rows (1 to 1000; default 100).
+    pub limit: Option<i64>,
+    /// The cursor: the id of the last row of the previous page. The response's
+    /// `Link: <…>; rel="next"` header names the next page while there is one.
+    pub after: Option<String>,
+}
+
+/// [`ListQuery`] for patients, which may include the archived ones.
+#[derive(Debug, Default, Deserialize, utoipa::IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct PatientListQuery {
+    pub limit: Option<i64>,
+    pub after: Option<String>,
+    /// Include archived patients (read-only), default false.
+    pub include_archived: Option<bool>,
+}
+
+/// One page of a list: its rows, and the cursor of the next page if there is one.
+#[derive(Debug)]
+pub struct Page<T> {
+    pub items: Vec<T>,
+    pub next_after: Option<String>,
+}
+
+/// Rows per page when `limit` is not given, and the most a page may hold.
+pub const PAGE_DEFAULT: i64 = 100;
+pub const PAGE_MAX: i64 = 1000;
+
+impl ListQuery {
+    /// The page size, checked (400 naming `limit`).
+    pub fn page_size(&self) -> Result<i64, super::ApiError> {
+        page_size(self.limit)
+    }
+}
+
+pub fn page_size(limit: Option<i64>) -> Result<i64, super::ApiError> {
+    match limit {
+        None => Ok(PAGE_DEFAULT),
+        Some(n) if (1..=PAGE_MAX).contains(&n) => Ok(n),
+        Some(n) => Err(super::ApiError::invalid(
+            "limit",
+            format!("{n}: between 1 and {PAGE_MAX}"),
+        )),
+    }
+}
+
+impl<T> Page<T> {
+    /// A page from up to `size + 1` fetched rows: the extra row only says that there is
+    /// a next page, whose cursor is the last kept row's id.
+    pub fn of(mut rows: Vec<T>, size: i64, id: impl Fn(&T) -> String) -> Page<T> {
+        let more = rows.len() as i64 > size;
+        rows.truncate(size.max(0) as usize);
+        let next_after = if more { rows.last().map(id) } else { None };
+        Page {
+            items: rows,
+            next_after,
+        }
+    }
+
+    pub fn map<U>(self, f: impl FnMut(T) -> U) -> Page<U> {
+        Page {
+            items: self.items.into_iter().map(f).collect(),
+            next_after: self.next_after,
+        }
+    }
 }

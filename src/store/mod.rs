@@ -10,6 +10,7 @@
 //! in batches, so that a control tick never waits for the disk.
 
 pub mod records;
+pub mod states;
 mod time;
 
 use sqlx::sqlite::{
@@ -20,6 +21,7 @@ use std::str::FromStr;
 use std::time::Duration;
 
 pub use records::*;
+pub use states::{JobStatus, ReachStatus, Role, SessionStatus};
 pub use time::now_rfc3339;
 
 /// The migrations of `migrations/`, compiled in.

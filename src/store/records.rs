@@ -1,6 +1,7 @@
 //! The rows of the store and the queries on them. Every read of a clinic's resource takes
 //! the caller's clinic id, so that another clinic's row is simply not found.
 
+use super::states::{JobStatus, ReachStatus, Role, SessionStatus};
 use super::{Store, StoreError, now_rfc3339};
 use sqlx::FromRow;
 
@@ -15,7 +16,7 @@ pub struct ClinicRow {
 pub struct KeyRow {
     pub id: String,
     pub clinic_id: String,
-    pub role: String,
+    pub role: Role,
     pub session_id: Option<String>,
     pub label: String,
     pub created_at: String,
@@ -44,13 +45,15 @@ pub struct SessionRow {
     pub clinic_id: String,
     pub patient_id: String,
     pub ordinal: i64,
-    pub status: String,
+    pub status: SessionStatus,
     pub model_version_id: Option<String>,
     pub config_json: String,
     pub state_json: Option<String>,
     pub fault: Option<String>,
     pub opened_at: String,
     pub closed_at: Option<String>,
+    /// `service::session::SavedCounters` as JSON, saved with `state_json`.
+    pub counters_json: Option<String>,
 }
 
 /// A model version without its (large) ident JSON.
@@ -93,7 +96,7 @@ pub struct JobRow {
     pub clinic_id: String,
     pub session_id: String,
     pub patient_id: String,
-    pub status: String,
+    pub status: JobStatus,
     pub protocol: String,
     pub reason: String,
     pub parent_version_id: Option<String>,
@@ -113,7 +116,7 @@ pub struct ReachRow {
     pub clinic_id: String,
     pub session_id: String,
     pub model_version_id: String,
-    pub status: String,
+    pub status: ReachStatus,
     pub request_json: String,
     pub phase: String,
     pub progress_done: i64,
@@ -209,6 +212,19 @@ impl Store {
             .await?)
     }
 
+    /// Clinics after the clinic `after` (keyset on creation time, then id), at most
+    /// `limit`.
+    pub async fn clinics_page(&self, after: Option<&str>, limit: i64) -> R<Vec<ClinicRow>> {
+        Ok(sqlx::query_as(
+            "SELECT * FROM clinics WHERE (?1 IS NULL OR (created_at, id) > \
+             (SELECT created_at, id FROM clinics WHERE id = ?1)) ORDER BY created_at, id LIMIT ?2",
+        )
+        .bind(after)
+        .bind(limit)
+        .fetch_all(&self.read)
+        .await?)
+    }
+
     pub async fn clinics(&self) -> R<Vec<ClinicRow>> {
         Ok(
             sqlx::query_as("SELECT * FROM clinics ORDER BY created_at, id")
@@ -221,7 +237,7 @@ impl Store {
         &self,
         id: &str,
         clinic_id: &str,
-        role: &str,
+        role: Role,
         key_sha256: &str,
         session_id: Option<&str>,
         label: &str,
@@ -243,7 +259,7 @@ impl Store {
         Ok(KeyRow {
             id: id.into(),
             clinic_id: clinic_id.into(),
-            role: role.into(),
+            role,
             session_id: session_id.map(str::to_string),
             label: label.into(),
             created_at,
@@ -261,13 +277,29 @@ impl Store {
         .await?)
     }
 
-    pub async fn keys(&self, clinic_id: &str) -> R<Vec<KeyRow>> {
+    /// The clinic's keys after the key `after`, at most `limit`.
+    pub async fn keys(&self, clinic_id: &str, after: Option<&str>, limit: i64) -> R<Vec<KeyRow>> {
         Ok(sqlx::query_as(
             "SELECT id, clinic_id, role, session_id, label, created_at, revoked_at \
-             FROM api_keys WHERE clinic_id = ? ORDER BY created_at, id",
+             FROM api_keys WHERE clinic_id = ?1 AND (?2 IS NULL OR (created_at, id) > \
+             (SELECT created_at, id FROM api_keys WHERE id = ?2 AND clinic_id = ?1)) \
+             ORDER BY created_at, id LIMIT ?3",
         )
         .bind(clinic_id)
+        .bind(after)
+        .bind(limit)
         .fetch_all(&self.read)
+        .await?)
+    }
+
+    pub async fn key(&self, clinic_id: &str, id: &str) -> R<Option<KeyRow>> {
+        Ok(sqlx::query_as(
+            "SELECT id, clinic_id, role, session_id, label, created_at, revoked_at \
+             FROM api_keys WHERE clinic_id = ? AND id = ?",
+        )
+        .bind(clinic_id)
+        .bind(id)
+        .fetch_optional(&self.read)
         .await?)
     }
 
@@ -295,21 +327,37 @@ impl Store {
         Ok(())
     }
 
+    /// A patient of the clinic, archived or not (`archived_at` says; an archived
+    /// patient is read-only).
     pub async fn patient(&self, clinic_id: &str, id: &str) -> R<Option<PatientRow>> {
-        Ok(sqlx::query_as(
-            "SELECT * FROM patients WHERE id = ? AND clinic_id = ? AND archived_at IS NULL",
+        Ok(
+            sqlx::query_as("SELECT * FROM patients WHERE id = ? AND clinic_id = ?")
+                .bind(id)
+                .bind(clinic_id)
+                .fetch_optional(&self.read)
+                .await?,
         )
-        .bind(id)
-        .bind(clinic_id)
-        .fetch_optional(&self.read)
-        .await?)
     }
 
-    pub async fn patients(&self, clinic_id: &str) -> R<Vec<PatientRow>> {
+    /// The clinic's patients after the patient `after`, at most `limit`; archived ones
+    /// only with `include_archived`.
+    pub async fn patients(
+        &self,
+        clinic_id: &str,
+        include_archived: bool,
+        after: Option<&str>,
+        limit: i64,
+    ) -> R<Vec<PatientRow>> {
         Ok(sqlx::query_as(
-            "SELECT * FROM patients WHERE clinic_id = ? AND archived_at IS NULL ORDER BY created_at, id",
+            "SELECT * FROM patients WHERE clinic_id = ?1 AND (?2 OR archived_at IS NULL) \
+             AND (?3 IS NULL OR (created_at, id) > \
+             (SELECT created_at, id FROM patients WHERE id = ?3 AND clinic_id = ?1)) \
+             ORDER BY created_at, id LIMIT ?4",
         )
         .bind(clinic_id)
+        .bind(include_archived)
+        .bind(after)
+        .bind(limit)
         .fetch_all(&self.read)
         .await?)
     }
@@ -356,7 +404,7 @@ impl Store {
         id: &str,
         clinic_id: &str,
         patient_id: &str,
-        status: &str,
+        status: SessionStatus,
         model_version_id: Option<&str>,
         config_json: impl FnOnce(i64) -> String,
     ) -> R<SessionRow> {
@@ -388,13 +436,14 @@ impl Store {
             clinic_id: clinic_id.into(),
             patient_id: patient_id.into(),
             ordinal,
-            status: status.into(),
+            status,
             model_version_id: model_version_id.map(str::to_string),
             config_json,
             state_json: None,
             fault: None,
             opened_at,
             closed_at: None,
+            counters_json: None,
         })
     }
 
@@ -406,6 +455,27 @@ impl Store {
                 .fetch_optional(&self.read)
                 .await?,
         )
+    }
+
+    /// The patient's sessions after the session `after` (by ordinal), at most `limit`.
+    pub async fn sessions_page(
+        &self,
+        clinic_id: &str,
+        patient_id: &str,
+        after: Option<&str>,
+        limit: i64,
+    ) -> R<Vec<SessionRow>> {
+        Ok(sqlx::query_as(
+            "SELECT * FROM sessions WHERE clinic_id = ?1 AND patient_id = ?2 AND (?3 IS NULL OR \
+             ordinal > (SELECT ordinal FROM sessions WHERE id = ?3 AND patient_id = ?2)) \
+             ORDER BY ordinal LIMIT ?4",
+        )
+        .bind(clinic_id)
+        .bind(patient_id)
+        .bind(after)
+        .bind(limit)
+        .fetch_all(&self.read)
+        .await?)
     }
 
     pub async fn sessions_of(&self, clinic_id: &str, patient_id: &str) -> R<Vec<SessionRow>> {
@@ -427,8 +497,13 @@ impl Store {
         )
     }
 
-    pub async fn set_session_status(&self, id: &str, status: &str, fault: Option<&str>) -> R<()> {
-        let closed = (status == "closed").then(now_rfc3339);
+    pub async fn set_session_status(
+        &self,
+        id: &str,
+        status: SessionStatus,
+        fault: Option<&str>,
+    ) -> R<()> {
+        let closed = (status == SessionStatus::Closed).then(now_rfc3339);
         sqlx::query(
             "UPDATE sessions SET status = ?, fault = COALESCE(?, fault), \
              closed_at = COALESCE(?, closed_at) WHERE id = ?",
@@ -442,9 +517,17 @@ impl Store {
         Ok(())
     }
 
-    pub async fn set_session_state(&self, id: &str, state_json: &str) -> R<()> {
-        sqlx::query("UPDATE sessions SET state_json = ? WHERE id = ?")
+    /// The simulator's state and the stream's counters, saved together so that a
+    /// restart resumes both from the same moment.
+    pub async fn set_session_state(
+        &self,
+        id: &str,
+        state_json: &str,
+        counters_json: &str,
+    ) -> R<()> {
+        sqlx::query("UPDATE sessions SET state_json = ?, counters_json = ? WHERE id = ?")
             .bind(state_json)
+            .bind(counters_json)
             .bind(id)
             .execute(&self.write)
             .await?;
@@ -452,6 +535,29 @@ impl Store {
     }
 
     // ---- model versions ----
+
+    /// The patient's versions after the version `after` (oldest first), at most `limit`.
+    pub async fn versions_page(
+        &self,
+        clinic_id: &str,
+        patient_id: &str,
+        after: Option<&str>,
+        limit: i64,
+    ) -> R<Vec<VersionRow>> {
+        Ok(sqlx::query_as(
+            "SELECT id, clinic_id, patient_id, parent_version_id, session_id, job_id, protocol, \
+             reason, data_hash, model_hash, metrics_json, created_at FROM model_versions \
+             WHERE clinic_id = ?1 AND patient_id = ?2 AND (?3 IS NULL OR (created_at, rowid) > \
+             (SELECT created_at, rowid FROM model_versions WHERE id = ?3 AND patient_id = ?2)) \
+             ORDER BY created_at, rowid LIMIT ?4",
+        )
+        .bind(clinic_id)
+        .bind(patient_id)
+        .bind(after)
+        .bind(limit)
+        .fetch_all(&self.read)
+        .await?)
+    }
 
     pub async fn versions_of(&self, clinic_id: &str, patient_id: &str) -> R<Vec<VersionRow>> {
         Ok(sqlx::query_as(
@@ -508,7 +614,7 @@ impl Store {
         .bind(&j.clinic_id)
         .bind(&j.session_id)
         .bind(&j.patient_id)
-        .bind(&j.status)
+        .bind(j.status)
         .bind(&j.protocol)
         .bind(&j.reason)
         .bind(&j.parent_version_id)
@@ -563,7 +669,10 @@ impl Store {
     }
 
     /// Ends a queued or running job as failed or cancelled; false if it had already ended.
-    pub async fn end_job(&self, id: &str, status: &str, error: &str) -> R<bool> {
+    /// A session still identifying (it has no model) becomes `needs_model`, with
+    /// `error` as its reason, in the same transaction.
+    pub async fn end_job(&self, id: &str, status: JobStatus, error: &str) -> R<bool> {
+        let mut tx = self.write.begin().await?;
         let r = sqlx::query(
             "UPDATE ident_jobs SET status = ?, error = ?, finished_at = ? \
              WHERE id = ? AND status IN ('queued', 'running')",
@@ -572,8 +681,17 @@ impl Store {
         .bind(error)
         .bind(now_rfc3339())
         .bind(id)
-        .execute(&self.write)
+        .execute(&mut *tx)
         .await?;
+        sqlx::query(
+            "UPDATE sessions SET status = 'needs_model', fault = ? WHERE status = 'identifying' \
+             AND model_version_id IS NULL AND id = (SELECT session_id FROM ident_jobs WHERE id = ?)",
+        )
+        .bind(format!("the identification {status}: {error}"))
+        .bind(id)
+        .execute(&mut *tx)
+        .await?;
+        tx.commit().await?;
         Ok(r.rows_affected() == 1)
     }
 
@@ -583,12 +701,12 @@ impl Store {
     /// (cancelled) meanwhile; returns whether it was written.
     pub async fn complete_job(&self, v: &NewVersion) -> R<bool> {
         let mut tx = self.write.begin().await?;
-        let status: Option<String> =
+        let status: Option<JobStatus> =
             sqlx::query_scalar("SELECT status FROM ident_jobs WHERE id = ?")
                 .bind(&v.job_id)
                 .fetch_optional(&mut *tx)
                 .await?;
-        if status.as_deref() != Some("running") {
+        if status != Some(JobStatus::Running) {
             return Ok(false);
         }
         let now = now_rfc3339();
@@ -624,8 +742,9 @@ impl Store {
         .execute(&mut *tx)
         .await?;
         sqlx::query(
-            "UPDATE sessions SET model_version_id = ?, \
-             status = CASE WHEN status = 'identifying' THEN 'ready' ELSE status END WHERE id = ?",
+            "UPDATE sessions SET model_version_id = ?, fault = CASE WHEN status = 'needs_model' \
+             THEN NULL ELSE fault END, status = CASE WHEN status IN ('identifying', 'needs_model') \
+             THEN 'ready' ELSE status END WHERE id = ?",
         )
         .bind(&v.id)
         .bind(&v.session_id)
@@ -636,7 +755,8 @@ impl Store {
     }
 
     /// At start-up: jobs left queued or running by a stopped server are failed, and their
-    /// sessions, if still identifying, become ready (with their previous model, if any).
+    /// sessions, if still identifying, become ready with their previous model, or
+    /// `needs_model` (with `reason`) if they have none.
     pub async fn fail_interrupted_jobs(&self, reason: &str) -> R<Vec<String>> {
         let mut tx = self.write.begin().await?;
         let ids: Vec<String> =
@@ -651,9 +771,14 @@ impl Store {
         .bind(now_rfc3339())
         .execute(&mut *tx)
         .await?;
-        sqlx::query("UPDATE sessions SET status = 'ready' WHERE status = 'identifying'")
-            .execute(&mut *tx)
-            .await?;
+        sqlx::query(
+            "UPDATE sessions SET status = CASE WHEN model_version_id IS NULL THEN 'needs_model' \
+             ELSE 'ready' END, fault = CASE WHEN model_version_id IS NULL THEN ? ELSE fault END \
+             WHERE status = 'identifying'",
+        )
+        .bind(reason)
+        .execute(&mut *tx)
+        .await?;
         sqlx::query(
             "UPDATE reaching_runs SET status = 'failed', error = ?, finished_at = ? WHERE status = 'running'",
         )
@@ -676,7 +801,7 @@ impl Store {
         .bind(&r.clinic_id)
         .bind(&r.session_id)
         .bind(&r.model_version_id)
-        .bind(&r.status)
+        .bind(r.status)
         .bind(&r.request_json)
         .bind(&r.created_at)
         .execute(&self.write)
@@ -707,15 +832,17 @@ impl Store {
         Ok(())
     }
 
+    /// Ends a running run; false if it had already ended (cancelled by a drain).
     pub async fn end_reach(
         &self,
         id: &str,
-        status: &str,
+        status: ReachStatus,
         result_json: Option<&str>,
         error: Option<&str>,
-    ) -> R<()> {
-        sqlx::query(
-            "UPDATE reaching_runs SET status = ?, result_json = ?, error = ?, finished_at = ? WHERE id = ?",
+    ) -> R<bool> {
+        let r = sqlx::query(
+            "UPDATE reaching_runs SET status = ?, result_json = ?, error = ?, finished_at = ? \
+             WHERE id = ? AND status = 'running'",
         )
         .bind(status)
         .bind(result_json)
@@ -724,7 +851,19 @@ impl Store {
         .bind(id)
         .execute(&self.write)
         .await?;
-        Ok(())
+        Ok(r.rows_affected() == 1)
+    }
+
+    /// The ids of the identification jobs and reaching runs that have not ended.
+    pub async fn active_work(&self) -> R<(Vec<String>, Vec<String>)> {
+        let jobs =
+            sqlx::query_scalar("SELECT id FROM ident_jobs WHERE status IN ('queued', 'running')")
+                .fetch_all(&self.write)
+                .await?;
+        let runs = sqlx::query_scalar("SELECT id FROM reaching_runs WHERE status = 'running'")
+            .fetch_all(&self.write)
+            .await?;
+        Ok((jobs, runs))
     }
 
     // ---- telemetry, stimulation log, audit ----

@@ -17,15 +17,19 @@ async fn clinic_flow_streaming_lineage_cross_clinic_stall_fault_and_bad_input() 
     let dir = TempDir::new("flow");
     let db = dir.0.join("fesarm.db");
     let admin_key = create_key(&db, "Clinic A", "admin", None);
+    let operator_key = create_key(&db, "Platform", "operator", None);
     let server = start(&dir).await;
     let base = format!("http://{}", server.http_addr);
     let grpc_addr = server.grpc_addr.to_string();
     let admin = Rest::new(&base, &admin_key);
+    let operator = admin.with_key(&operator_key);
 
-    // Clinics and keys.
+    // Clinics (the platform's operator makes them) and keys.
     let clinics = admin.get("/v1/clinics").await.1;
     let clinic_a = clinics[0]["id"].as_str().unwrap().to_string();
-    let clinic_b = admin.ok("/v1/clinics", json!({"name": "Clinic B"})).await["id"]
+    let clinic_b = operator
+        .ok("/v1/clinics", json!({"name": "Clinic B"}))
+        .await["id"]
         .as_str()
         .unwrap()
         .to_string();
@@ -35,7 +39,7 @@ async fn clinic_flow_streaming_lineage_cross_clinic_stall_fault_and_bad_input() 
             json!({"role": "clinician"}),
         )
         .await;
-    let key_b = admin
+    let key_b = operator
         .ok(
             &format!("/v1/clinics/{clinic_b}/keys"),
             json!({"role": "clinician"}),

@@ -17,6 +17,29 @@ fn free_port() -> u16 {
         .port()
 }
 
+/// SIGTERM the server and wait for it to exit, at most 5 s (the drain's bound); the
+/// seconds it took.
+async fn sigterm_and_wait(server: &mut Server) -> f64 {
+    let sigterm = Instant::now();
+    let killed = Command::new("kill")
+        .args(["-TERM", &server.child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    let status = loop {
+        if let Some(s) = server.child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(
+            sigterm.elapsed() < Duration::from_secs(5),
+            "still running 5 s after SIGTERM"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
+    assert!(status.success(), "{status:?}");
+    sigterm.elapsed().as_secs_f64()
+}
+
 struct Server {
     child: Child,
     http: String,
@@ -112,12 +135,16 @@ async fn sigkill_mid_job_then_restart_and_sigterm_drain() {
         json!([]),
         "no partial version"
     );
+    // The session survived the restart, without a model: `needs_model`, with why.
     let s = rest.get(&format!("/v1/sessions/{sid}")).await.1;
-    assert_eq!(
-        s["status"], "ready",
-        "the session survived the restart: {s}"
-    );
+    assert_eq!(s["status"], "needs_model", "{s}");
     assert!(s["model_version_id"].is_null());
+    assert!(
+        s["fault"]
+            .as_str()
+            .is_some_and(|f| f.contains("server stopped")),
+        "{s}"
+    );
 
     // Identify again (small), then stream in real time and SIGTERM the server.
     let job = rest
@@ -263,4 +290,97 @@ async fn a_faulted_session_stays_faulted_across_a_sigkill() {
             }
         }
     }
+}
+
+/// Issue 20: SIGTERM while a 512-target identification runs cancels it with the reason
+/// "server stopping", writes no version, and the process exits within 5 s; and the
+/// stream counters saved with the session's state survive a SIGKILL.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_cancels_a_running_identification_and_counters_survive_sigkill() {
+    let dir = TempDir::new("drain-job");
+    let db = dir.0.join("fesarm.db");
+    let key = create_key(&db, "Clinic", "clinician", None);
+    let mut server = spawn_server(&dir, "first.log").await;
+    let rest = Rest::new(&server.http, &key);
+    let pid = rest.ok("/v1/patients", json!({"name": "p"})).await["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let sid = open_identified_session(&rest, &pid).await;
+
+    // Stream 60 frames (two updates each), a duplicate and an out-of-order one among
+    // them, then end the stream: its stop saves the state with the counters.
+    let mut client = grpc_client(&server.grpc, &key).await;
+    let mut src = EmgSource::new(8, 5);
+    let mut frames = Vec::new();
+    for k in 0..60 {
+        let f = src.frame(&sid, 134, 0.05);
+        frames.push(f.clone());
+        if k == 20 {
+            frames.push(f);
+        }
+        if k == 40 {
+            let mut old = frames[3].clone();
+            old.session_id = sid.clone();
+            frames.push(old);
+        }
+    }
+    let mut st = client
+        .stream_emg(tokio_stream::iter(frames))
+        .await
+        .unwrap()
+        .into_inner();
+    while let Ok(Some(_)) = st.message().await {}
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let before = rest.get(&format!("/v1/sessions/{sid}")).await.1;
+    assert_eq!(before["stats"]["frames_accepted"], 60, "{before}");
+    assert_eq!(before["stats"]["frames_duplicate"], 1, "{before}");
+    assert_eq!(before["stats"]["frames_out_of_order"], 1, "{before}");
+    server.child.kill().unwrap(); // SIGKILL
+    server.child.wait().unwrap();
+    let mut server = spawn_server(&dir, "second.log").await;
+    let rest = Rest::new(&server.http, &key);
+    let after = rest.get(&format!("/v1/sessions/{sid}")).await.1;
+    assert_eq!(after["stats"], before["stats"], "counters survive: {after}");
+    assert_eq!(after["updates"], before["updates"]);
+
+    // A 512-target re-identification, running, then SIGTERM.
+    let versions = rest
+        .get(&format!("/v1/patients/{pid}/model-versions"))
+        .await
+        .1;
+    let job = rest
+        .ok(
+            &format!("/v1/sessions/{sid}/identifications"),
+            json!({"targets": 512}),
+        )
+        .await;
+    let job_id = job["id"].as_str().unwrap().to_string();
+    let t0 = Instant::now();
+    loop {
+        let j = rest.get(&format!("/v1/identifications/{job_id}")).await.1;
+        if j["status"] == "running" && j["progress_done"].as_i64().unwrap() > 0 {
+            break;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(60), "{j}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let exit_s = sigterm_and_wait(&mut server).await;
+    eprintln!("SIGTERM with a 512-target identification running: exited in {exit_s:.2} s");
+
+    let server = spawn_server(&dir, "third.log").await;
+    let rest = Rest::new(&server.http, &key);
+    let j = rest.get(&format!("/v1/identifications/{job_id}")).await.1;
+    assert_eq!(j["status"], "cancelled", "{j}");
+    assert_eq!(j["error"], "server stopping", "{j}");
+    assert!(j["model_version_id"].is_null(), "{j}");
+    assert_eq!(
+        rest.get(&format!("/v1/patients/{pid}/model-versions"))
+            .await
+            .1,
+        versions,
+        "no version written"
+    );
+    let s = rest.get(&format!("/v1/sessions/{sid}")).await.1;
+    assert_eq!(s["status"], "ready", "the session keeps its model: {s}");
 }

@@ -388,7 +388,6 @@ async fn limits_reach_open_sessions_and_the_stream_rules_hold() {
     let changes: Vec<Value> = c
         .server
         .service
-        .store
         .audit_log(patient["clinic_id"].as_str().unwrap(), 100)
         .await
         .unwrap()
