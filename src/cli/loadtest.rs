@@ -76,6 +76,19 @@ fn http_json(
     ))
 }
 
+/// Poll an identification job until it ends; its final status.
+async fn job_end(http: SocketAddr, key: &str, job: &str) -> Result<String, CliError> {
+    loop {
+        let path = format!("/v1/identifications/{job}");
+        let (_, j) = call_http(http, key, "GET", path, serde_json::Value::Null).await?;
+        match j["status"].as_str() {
+            Some("queued" | "running") => tokio::time::sleep(Duration::from_millis(250)).await,
+            Some(s) => return Ok(s.to_string()),
+            None => return Err(CliError::Usage(format!("identification: {j}"))),
+        }
+    }
+}
+
 /// [`http_json`] off the runtime's threads.
 async fn call_http(
     http: SocketAddr,
@@ -300,18 +313,9 @@ async fn drive(
         .as_str()
         .unwrap_or_default()
         .to_string();
-    loop {
-        let (_, j) = call(
-            "GET",
-            format!("/v1/identifications/{job}"),
-            serde_json::Value::Null,
-        )
-        .await?;
-        match j["status"].as_str() {
-            Some("succeeded") => break,
-            Some("queued" | "running") => tokio::time::sleep(Duration::from_millis(250)).await,
-            _ => return Err(CliError::Usage(format!("identification: {j}"))),
-        }
+    let status = job_end(http, key, &job).await?;
+    if status != "succeeded" {
+        return Err(CliError::Usage(format!("identification: {status}")));
     }
     let rss_idle = rss_kb(server_pid).unwrap_or(0);
     let mut sessions = vec![first["id"].as_str().unwrap_or_default().to_string()];
@@ -478,20 +482,7 @@ async fn run_jobs(
             .as_str()
             .unwrap_or_default()
             .to_string();
-        let status = loop {
-            tokio::time::sleep(Duration::from_millis(500)).await;
-            let (_, j) = call(
-                "GET",
-                format!("/v1/identifications/{job}"),
-                serde_json::Value::Null,
-            )
-            .await?;
-            match j["status"].as_str() {
-                Some("queued" | "running") => {}
-                Some(s) => break s.to_string(),
-                None => return Err(CliError::Usage(format!("identification: {j}"))),
-            }
-        };
+        let status = job_end(http, key, &job).await?;
         if status == "succeeded" {
             stats.succeeded += 1;
             stats

@@ -40,6 +40,16 @@ async fn sigterm_and_wait(server: &mut Server) -> f64 {
     sigterm.elapsed().as_secs_f64()
 }
 
+/// A new patient and their first session, identified (small).
+async fn identified_patient(rest: &Rest) -> (String, String) {
+    let pid = rest.ok("/v1/patients", json!({"name": "p"})).await["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let sid = open_identified_session(rest, &pid).await;
+    (pid, sid)
+}
+
 struct Server {
     child: Child,
     http: String,
@@ -234,11 +244,7 @@ async fn a_faulted_session_stays_faulted_across_a_sigkill() {
     let key = create_key(&db, "Clinic", "clinician", None);
     let mut server = spawn_server(&dir, "first.log").await;
     let rest = Rest::new(&server.http, &key);
-    let pid = rest.ok("/v1/patients", json!({"name": "p"})).await["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
-    let sid = open_identified_session(&rest, &pid).await;
+    let (_, sid) = identified_patient(&rest).await;
     // An absurd push throws the arm out of the model: the session faults.
     let (s, v) = rest
         .post(
@@ -302,11 +308,7 @@ async fn sigterm_cancels_a_running_identification_and_counters_survive_sigkill()
     let key = create_key(&db, "Clinic", "clinician", None);
     let mut server = spawn_server(&dir, "first.log").await;
     let rest = Rest::new(&server.http, &key);
-    let pid = rest.ok("/v1/patients", json!({"name": "p"})).await["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
-    let sid = open_identified_session(&rest, &pid).await;
+    let (pid, sid) = identified_patient(&rest).await;
 
     // Stream 60 frames (two updates each), a duplicate and an out-of-order one among
     // them, then end the stream: its stop saves the state with the counters.
