@@ -26,6 +26,12 @@ async fn sigterm_and_wait(server: &mut Server) -> f64 {
         .status()
         .unwrap();
     assert!(killed.success());
+    wait_exit(server, sigterm).await
+}
+
+/// Wait for the server to exit cleanly, at most 5 s after the SIGTERM sent at
+/// `sigterm`; the seconds since then.
+async fn wait_exit(server: &mut Server, sigterm: Instant) -> f64 {
     let status = loop {
         if let Some(s) = server.child.try_wait().unwrap() {
             break s;
@@ -211,17 +217,7 @@ async fn sigkill_mid_job_then_restart_and_sigterm_drain() {
             .all(|c| c.current_ma == 0.0 && c.pulse_width_us == 0.0)
     );
 
-    let status = loop {
-        if let Some(s) = server.child.try_wait().unwrap() {
-            break s;
-        }
-        assert!(
-            sigterm.elapsed() < Duration::from_secs(5),
-            "still running 5 s after SIGTERM"
-        );
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    };
-    assert!(status.success(), "{status:?}");
+    wait_exit(&mut server, sigterm).await;
     sender.abort();
     let store = fesarm::store::Store::open(&db).await.unwrap();
     assert_eq!(store.integrity_check().await.unwrap(), "ok");
