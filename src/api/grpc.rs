@@ -610,7 +610,7 @@ impl FesArm for GrpcApi {
             patient_id: v.patient_id,
             parent_version_id: v.parent_version_id.unwrap_or_default(),
             session_id: v.session_id,
-            protocol: v.protocol,
+            protocol: v.protocol.as_str().into(),
             reason: v.reason,
             data_hash: v.data_hash,
             model_hash: v.model_hash,

@@ -50,6 +50,27 @@ fn http_json(
     key: &str,
     body: &serde_json::Value,
 ) -> Result<(u16, serde_json::Value), CliError> {
+    let (status, body) = http_text(addr, method, path, key, body)?;
+    // The servers answer small JSON bodies with a Content-Length (no chunking).
+    Ok((
+        status,
+        serde_json::from_str(&body).unwrap_or(serde_json::Value::Null),
+    ))
+}
+
+/// The value of an unlabelled Prometheus counter or gauge in `/metrics` text.
+fn metric(text: &str, name: &str) -> Option<f64> {
+    text.lines()
+        .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.trim().parse().ok())
+}
+
+fn http_text(
+    addr: SocketAddr,
+    method: &str,
+    path: &str,
+    key: &str,
+    body: &serde_json::Value,
+) -> Result<(u16, String), CliError> {
     let err = |e: std::io::Error| CliError::Usage(format!("HTTP {method} {path}: {e}"));
     let mut s = std::net::TcpStream::connect_timeout(&addr, Duration::from_secs(5)).map_err(err)?;
     s.set_read_timeout(Some(Duration::from_secs(60)))
@@ -69,11 +90,7 @@ fn http_json(
     let text = String::from_utf8_lossy(&buf);
     let status: u16 = text.get(9..12).and_then(|c| c.parse().ok()).unwrap_or(0);
     let body = text.split("\r\n\r\n").nth(1).unwrap_or("");
-    // The servers answer small JSON bodies with a Content-Length (no chunking).
-    Ok((
-        status,
-        serde_json::from_str(body).unwrap_or(serde_json::Value::Null),
-    ))
+    Ok((status, body.to_string()))
 }
 
 /// Poll an identification job until it ends; its final status.
@@ -234,6 +251,11 @@ fn run_in(args: &LoadtestArgs, dir: &std::path::Path) -> Result<(), CliError> {
             g("server_latency_p50_us"),
             g("server_latency_p99_us"),
             g("server_latency_max_us")
+        );
+        println!(
+            "store: {} log records dropped (full queue), {} in failed batches",
+            g("log_records_dropped"),
+            g("log_records_failed")
         );
         println!(
             "server RSS: {} MB idle (1 session), {} MB streaming; {} MB per added session",
@@ -400,6 +422,17 @@ async fn drive(
         }
     }
     let rss_streaming = peak_rss.load(std::sync::atomic::Ordering::Relaxed);
+    // Records the store lost: dropped by a full queue, or in a batch that failed.
+    let metrics = {
+        let key = key.to_string();
+        tokio::task::spawn_blocking(move || {
+            http_text(http, "GET", "/metrics", &key, &serde_json::Value::Null)
+        })
+        .await
+        .map_err(|e| CliError::Usage(e.to_string()))??
+        .1
+    };
+    let lost = |name: &str| metric(&metrics, name).unwrap_or(f64::NAN);
     let expected = (frames as f64 * frame_len as f64 / fs_per_update(args.fs_hz)).round() as u64
         * args.sessions as u64;
     let mut lat = all.server_latency_us.clone();
@@ -419,6 +452,8 @@ async fn drive(
         "server_latency_p50_us": percentile(&mut lat, 50.0),
         "server_latency_p99_us": percentile(&mut lat, 99.0),
         "server_latency_max_us": lat.last().copied().unwrap_or(0),
+        "log_records_dropped": lost("fesarm_log_records_dropped_total"),
+        "log_records_failed": lost("fesarm_log_records_failed_total"),
         "rss_idle_mb": mb(rss_idle),
         "rss_streaming_mb": mb(rss_streaming),
         "jobs": args.jobs,

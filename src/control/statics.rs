@@ -26,10 +26,10 @@
 
 use super::solver::{ExcitationSolver, SolverError};
 use crate::ident::config::{ConfigAngles, config_angles, load_point_jacobian};
-use crate::ident::gp::TorqueModel;
+use crate::ident::gp::{N_OUT, TorqueModel};
 use crate::ident::identify::{IdentError, Identified};
 use crate::sim::{Plant, SimError};
-use nalgebra::{DMatrix, DVector};
+use nalgebra::{DMatrix, DVector, Matrix3xX};
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, thiserror::Error)]
@@ -313,6 +313,43 @@ pub struct StaticController<'k> {
     r: DMatrix<f64>,
     tau: DVector<f64>,
     u_max: DVector<f64>,
+    at_goal: Option<AtGoal>,
+}
+
+/// What depends on the goal alone: p̂ and R̂ at its configuration, and the hand Jacobian
+/// at its posture (when it has one). A goal holds for many updates, and under `fesarm
+/// loadtest` the GP means were 8 % of a session's tick (issue 20), so they are computed
+/// once per goal; the values are the same bits as computed afresh.
+#[derive(Debug, Clone)]
+struct AtGoal {
+    config_rad: ConfigAngles,
+    q_rad: Vec<f64>,
+    p: [f64; N_OUT],
+    r: DMatrix<f64>,
+    j: Option<Matrix3xX<f64>>,
+}
+
+impl AtGoal {
+    fn of(knowledge: &ArmKnowledge, plant: &Plant, goal: &Goal, ndof: usize) -> AtGoal {
+        let mut r = DMatrix::zeros(4, knowledge.muscles.len());
+        for (g, model) in knowledge.muscles.iter().enumerate() {
+            let rg = model.predict_mean(&goal.config_rad);
+            for k in 0..4 {
+                r[(k, g)] = rg[k];
+            }
+        }
+        AtGoal {
+            config_rad: goal.config_rad,
+            q_rad: goal.q_rad.clone(),
+            p: knowledge.passive.predict_mean(&goal.config_rad),
+            r,
+            j: (goal.q_rad.len() == ndof).then(|| load_point_jacobian(plant, &goal.q_rad)),
+        }
+    }
+
+    fn holds_for(&self, goal: &Goal) -> bool {
+        self.config_rad == goal.config_rad && self.q_rad == goal.q_rad
+    }
 }
 
 impl<'k> StaticController<'k> {
@@ -343,6 +380,7 @@ impl<'k> StaticController<'k> {
             r: DMatrix::zeros(4, m),
             tau: DVector::zeros(4),
             u_max,
+            at_goal: None,
         })
     }
 
@@ -458,27 +496,28 @@ impl<'k> StaticController<'k> {
         let f = self
             .pid
             .force(&self.settings.pid, goal.wrist_m, wrist, dt_s);
+        let at = match &mut self.at_goal {
+            Some(a) if a.holds_for(goal) => a,
+            slot => slot.insert(AtGoal::of(self.knowledge, plant, goal, q.len())),
+        };
         // J at the goal's posture, as p̂ and R̂ (module documentation); at the measured one
         // only for a goal without joint angles.
-        let j = if goal.q_rad.len() == q.len() {
-            load_point_jacobian(plant, &goal.q_rad)
-        } else {
-            load_point_jacobian(plant, q)
+        let measured_j;
+        let j = match &at.j {
+            Some(j) => j,
+            None => {
+                measured_j = load_point_jacobian(plant, q);
+                &measured_j
+            }
         };
         let c = config_angles(plant, q);
-        let p = self.knowledge.passive.predict_mean(&goal.config_rad);
         let kq = self.settings.pid.config_kp_nm_per_rad;
         for k in 0..4 {
-            self.tau[k] = p[k]
+            self.tau[k] = at.p[k]
                 + (0..3).map(|i| j[(i, k)] * f[i]).sum::<f64>()
                 + kq * (goal.config_rad[k] - c[k]);
         }
-        for (g, model) in self.knowledge.muscles.iter().enumerate() {
-            let r = model.predict_mean(&goal.config_rad);
-            for k in 0..4 {
-                self.r[(k, g)] = r[k];
-            }
-        }
+        self.r.copy_from(&at.r);
         ((e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt(), f)
     }
 }

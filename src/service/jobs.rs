@@ -24,7 +24,10 @@ use crate::ident::identify::{self, IdentError, IdentSettings, Identified};
 use crate::ident::reident::{ReidentSettings, reidentify_cancellable};
 use crate::ident::targets::GridSpec;
 use crate::sim::Plant;
-use crate::store::{JobRow, JobStatus, NewVersion, ReachStatus, SessionStatus, now_rfc3339};
+use crate::store::{
+    JobProtocol, JobRow, JobStatus, NewVersion, ReachStatus, SessionStatus, VersionProtocol,
+    now_rfc3339,
+};
 use sha2::{Digest, Sha256};
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -200,7 +203,7 @@ struct Outcome {
     identified: Identified,
     /// The protocol that was run (`full`, or `reduced` for a re-identification that the
     /// check targets accepted) and why.
-    protocol: String,
+    protocol: VersionProtocol,
     reason: String,
     /// Re-identification figures for the version's metrics (check errors, time).
     reident: Option<serde_json::Value>,
@@ -241,7 +244,7 @@ fn run_identification(
             )?;
             let finite = |v: f64| v.is_finite().then_some(v);
             Ok(Outcome {
-                protocol: r.protocol.as_str().into(),
+                protocol: r.protocol.into(),
                 reason: format!("session {ordinal}: {}", r.reason),
                 reident: Some(serde_json::json!({
                     "check_error": finite(r.check_error),
@@ -269,7 +272,7 @@ fn run_identification(
             let identified = identify::fit(plant.model(), settings, &groups, data, &options, None)?;
             Ok(Outcome {
                 identified,
-                protocol: "full".into(),
+                protocol: VersionProtocol::Full,
                 reason: format!(
                     "session {ordinal}: first identification of the patient (no previous model)"
                 ),
@@ -372,14 +375,14 @@ impl Service {
         // or full) and why when it ends.
         let (protocol, reason) = match &parent {
             Some(p) => (
-                "reident",
+                JobProtocol::Reident,
                 format!(
                     "session {}: re-identification from version {}: the reduced protocol, or the full one if its check targets ask for it",
                     row.ordinal, p.id
                 ),
             ),
             None => (
-                "full",
+                JobProtocol::Full,
                 format!(
                     "session {}: first identification of the patient (no previous model)",
                     row.ordinal
@@ -392,7 +395,7 @@ impl Service {
             session_id: session_id.into(),
             patient_id: row.patient_id.clone(),
             status: JobStatus::Queued,
-            protocol: protocol.into(),
+            protocol,
             reason,
             parent_version_id: parent.as_ref().map(|p| p.id.clone()),
             settings_json: serde_json::to_string(&settings).unwrap_or_default(),

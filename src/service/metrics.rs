@@ -113,7 +113,7 @@ impl Metrics {
         }
     }
 
-    pub fn render(&self, dropped_records: u64) -> String {
+    pub fn render(&self, dropped_records: u64, failed_records: u64) -> String {
         let mut out = String::new();
         let _ = writeln!(
             out,
@@ -220,6 +220,12 @@ impl Metrics {
             "fesarm_log_records_dropped_total",
             "Telemetry records dropped by a full write queue.",
             dropped_records,
+        );
+        counter(
+            &mut out,
+            "fesarm_log_records_failed_total",
+            "Telemetry, stimulation-log and session-state records whose batch write failed.",
+            failed_records,
         );
         let _ = writeln!(
             out,

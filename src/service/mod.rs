@@ -175,6 +175,15 @@ struct PatientSettings {
     profile: Option<serde_json::Value>,
 }
 
+/// A closed session's state and counters, as the store saves them.
+fn state_row(h: &SessionHandle, state: &EngineState) -> crate::store::StateRow {
+    crate::store::StateRow {
+        session_id: h.id.clone(),
+        state_json: serde_json::to_string(state).unwrap_or_default(),
+        counters_json: h.counters.to_json(),
+    }
+}
+
 fn corrupt(what: &str, e: impl std::fmt::Display) -> ApiError {
     ApiError::Internal(format!("stored `{what}` is invalid: {e}"))
 }
@@ -397,14 +406,9 @@ impl Service {
     /// The state a closing actor handed back, with the stream counters: logged and
     /// counted if the write fails (nobody is left to answer).
     async fn save_closed_state(&self, h: &SessionHandle, state: &EngineState) {
-        let json = serde_json::to_string(state).unwrap_or_default();
-        if let Err(e) = self
-            .store
-            .set_session_state(&h.id, &json, &h.counters.to_json())
-            .await
-        {
+        if let Err(e) = self.store.save_state(state_row(h, state)).await {
             tracing::error!(session = %h.id, error = %e, "saving the session state failed");
-            self.metrics.store_error("set_session_state");
+            self.metrics.store_error("save_state");
         }
     }
 
@@ -418,7 +422,8 @@ impl Service {
 
     /// The metrics in Prometheus text.
     pub fn render_metrics(&self) -> String {
-        self.metrics.render(self.store.dropped_records())
+        self.metrics
+            .render(self.store.dropped_records(), self.store.failed_records())
     }
 
     /// The last `limit` audit entries of a clinic (newest first).

@@ -6,7 +6,7 @@ use super::{ApiError, Service, auth, not_found};
 use crate::control::ArmKnowledge;
 use crate::control::feasibility::{FeasibilitySettings, build_map};
 use crate::control::follower::{FollowerSettings, random_starts, reach};
-use crate::store::{ReachRow, ReachStatus, now_rfc3339};
+use crate::store::{ReachPhase, ReachRow, ReachStatus, now_rfc3339};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
@@ -58,7 +58,7 @@ impl Service {
             model_version_id: version.clone(),
             status: ReachStatus::Running,
             request_json: serde_json::json!({"to_m": req.to_m, "from_m": req.from_m, "seed": req.seed, "min_distance_m": min_d, "feasibility_counts": counts}).to_string(),
-            phase: "queued".into(),
+            phase: ReachPhase::Queued,
             progress_done: 0,
             progress_total: 0,
             result_json: None,
@@ -94,7 +94,12 @@ impl Service {
                     async move {
                         let saved = service
                             .store
-                            .reach_progress(&run_id, "feasibility map", now.0, now.1)
+                            .reach_progress(
+                                &run_id,
+                                ReachPhase::of_progress(now.0, now.1),
+                                now.0,
+                                now.1,
+                            )
                             .await;
                         if let Err(e) = saved {
                             tracing::warn!(run = %run_id, error = %e, "saving the run's progress failed");

@@ -17,7 +17,7 @@ use crate::control::ArmKnowledge;
 use crate::ident::identify::Identified;
 use crate::sim::Plant;
 use crate::stim::{Recruitment, SafetyLimits, StimCommand};
-use crate::store::{LogRecord, SessionStatus, StimulationRow, Store, TelemetryRow};
+use crate::store::{LogRecord, SessionStatus, StateRow, StimulationRow, Store, TelemetryRow};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Instant;
@@ -200,18 +200,29 @@ pub fn spawn(init: ActorInit) -> std::io::Result<mpsc::Sender<Msg>> {
     Ok(tx)
 }
 
+fn state_row(init: &ActorInit, state: &EngineState) -> StateRow {
+    StateRow {
+        session_id: init.session_id.clone(),
+        state_json: serde_json::to_string(state).unwrap_or_default(),
+        counters_json: init.counters.to_json(),
+    }
+}
+
+/// Queue the periodic snapshot behind the session's telemetry, for the store's batch
+/// writer. Like a telemetry row it is dropped (and counted) if the queue is full: the
+/// actor never waits for the disk mid-stream, and the next snapshot follows a second
+/// later.
+fn snapshot_state(init: &ActorInit, state: &EngineState) {
+    init.store.log(LogRecord::State(state_row(init, state)));
+}
+
+/// Queue the state of a fault, a step or a close, waiting for room if the queue is full:
+/// a restart must find it.
 fn save_state(init: &ActorInit, state: &EngineState) {
-    let store = init.store.clone();
-    let metrics = init.metrics.clone();
-    let id = init.session_id.clone();
-    let json = serde_json::to_string(state).unwrap_or_default();
-    let counters = init.counters.to_json();
-    init.runtime.spawn(async move {
-        if let Err(e) = store.set_session_state(&id, &json, &counters).await {
-            tracing::error!(session = %id, error = %e, "saving the session state failed");
-            metrics.store_error("set_session_state");
-        }
-    });
+    if let Err(e) = init.store.save_state_blocking(state_row(init, state)) {
+        tracing::error!(session = %init.session_id, error = %e, "saving the session state failed");
+        init.metrics.store_error("save_state");
+    }
 }
 
 fn log_stimulation(init: &ActorInit, t_s: f64, reason: &str, commands: &[StimCommand]) {
@@ -395,7 +406,7 @@ fn run(mut init: ActorInit, mut rx: mpsc::Receiver<Msg>) {
                     }
                     if engine.updates() >= last_snapshot + SNAPSHOT_EVERY {
                         last_snapshot = engine.updates();
-                        save_state(&init, &engine.state());
+                        snapshot_state(&init, &engine.state());
                     }
                     let _ = reply.send(r);
                 }
@@ -403,7 +414,8 @@ fn run(mut init: ActorInit, mut rx: mpsc::Receiver<Msg>) {
                     let commands = engine.stop();
                     log_stimulation(&init, engine.t_s(), reason.as_str(), &commands);
                     tracing::warn!(session = %init.session_id, reason = reason.as_str(), t_s = engine.t_s(), "stimulation stopped");
-                    save_state(&init, &engine.state());
+                    // A stall's stop must not wait for the disk either.
+                    snapshot_state(&init, &engine.state());
                     let _ = reply.send(Stopped {
                         t_s: engine.emg_time_s(),
                         updates: engine.updates(),

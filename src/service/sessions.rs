@@ -420,10 +420,8 @@ impl Service {
         }
         if let Some(h) = self.handle(id)? {
             if let Ok(state) = self.ask(&h, |reply| Msg::Close { reply }).await {
-                let json = serde_json::to_string(&state).unwrap_or_default();
-                self.store
-                    .set_session_state(id, &json, &h.counters.to_json())
-                    .await?;
+                self.store.save_state(super::state_row(&h, &state)).await?;
+                self.store.flush().await;
             }
             let mut m = self.registry()?;
             m.remove(id);

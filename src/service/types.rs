@@ -5,7 +5,9 @@
 use super::auth::Role;
 use super::engine::EmgSetup;
 use crate::stim::{ChannelRecruitment, SafetyLimits, StimCommand};
-use crate::store::{JobStatus, ReachStatus, SessionStatus};
+use crate::store::{
+    JobProtocol, JobStatus, ReachPhase, ReachStatus, SessionStatus, VersionProtocol,
+};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
@@ -241,7 +243,7 @@ pub struct IdentJob {
     pub session_id: String,
     pub patient_id: String,
     pub status: JobStatus,
-    pub protocol: String,
+    pub protocol: JobProtocol,
     pub reason: String,
     pub parent_version_id: Option<String>,
     #[schema(value_type = Object)]
@@ -262,7 +264,7 @@ pub struct ModelVersion {
     pub parent_version_id: Option<String>,
     pub session_id: String,
     pub job_id: String,
-    pub protocol: String,
+    pub protocol: VersionProtocol,
     pub reason: String,
     pub data_hash: String,
     pub model_hash: String,
@@ -314,7 +316,7 @@ pub struct ReachRun {
     pub session_id: String,
     pub model_version_id: String,
     pub status: ReachStatus,
-    pub phase: String,
+    pub phase: ReachPhase,
     pub progress_done: i64,
     pub progress_total: i64,
     #[schema(value_type = Option<Object>)]

@@ -7,7 +7,10 @@
 //! writes). Every connection has foreign keys on and a busy timeout, for other processes
 //! (`fesarm admin`) that write to the same file. High-rate records (telemetry, the
 //! stimulation log) go through [`Store::log`], a channel into one task that writes them
-//! in batches, so that a control tick never waits for the disk.
+//! in batches, so that a control tick never waits for the disk; the sessions' state
+//! snapshots take the same queue ([`Store::save_state`]), in order, so that 300 sessions
+//! saving once a second are one commit per batch instead of 300 (they saturated the one
+//! write connection, and a read behind them timed out after 30 s: issue 20).
 
 pub mod records;
 pub mod states;
@@ -21,7 +24,9 @@ use std::str::FromStr;
 use std::time::Duration;
 
 pub use records::*;
-pub use states::{JobStatus, ReachStatus, Role, SessionStatus};
+pub use states::{
+    JobProtocol, JobStatus, ReachPhase, ReachStatus, Role, SessionStatus, VersionProtocol,
+};
 pub use time::now_rfc3339;
 
 /// The migrations of `migrations/`, compiled in.
@@ -35,6 +40,8 @@ pub enum StoreError {
     Migrate(#[from] sqlx::migrate::MigrateError),
     #[error("stored JSON of `{what}` is invalid: {reason}")]
     Corrupt { what: String, reason: String },
+    #[error("the store's batch writer has stopped")]
+    WriterStopped,
 }
 
 /// How long a connection waits for another process's write lock.
@@ -45,7 +52,10 @@ pub struct Store {
     pub(crate) write: SqlitePool,
     pub(crate) read: SqlitePool,
     log_tx: tokio::sync::mpsc::Sender<LogRecord>,
+    /// Wakes the batch writer before its gathering window ends (a flush).
+    flush_now: std::sync::Arc<tokio::sync::Notify>,
     dropped: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    failed: std::sync::Arc<std::sync::atomic::AtomicU64>,
 }
 
 /// A high-rate record for the batch writer.
@@ -53,6 +63,8 @@ pub struct Store {
 pub enum LogRecord {
     Telemetry(TelemetryRow),
     Stimulation(StimulationRow),
+    /// Written over the session's previous snapshot.
+    State(StateRow),
     /// Answered once everything queued before it is written.
     Flush(tokio::sync::oneshot::Sender<()>),
 }
@@ -73,7 +85,7 @@ impl Store {
         let write = SqlitePoolOptions::new()
             .max_connections(1)
             .acquire_timeout(Duration::from_secs(30))
-            .connect_with(options(path)?)
+            .connect_with(options(path)?.pragma("cache_size", (-WRITE_CACHE_KIB).to_string()))
             .await?;
         MIGRATOR.run(&write).await?;
         let read = SqlitePoolOptions::new()
@@ -83,13 +95,17 @@ impl Store {
             .await?;
         let (log_tx, log_rx) = tokio::sync::mpsc::channel(LOG_QUEUE);
         let dropped = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+        let failed = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+        let flush_now = std::sync::Arc::new(tokio::sync::Notify::new());
         let store = Store {
             write,
             read,
             log_tx,
+            flush_now: flush_now.clone(),
             dropped,
+            failed: failed.clone(),
         };
-        tokio::spawn(batch_writer(store.write.clone(), log_rx));
+        tokio::spawn(batch_writer(store.write.clone(), log_rx, flush_now, failed));
         Ok(store)
     }
 
@@ -130,10 +146,34 @@ impl Store {
         self.dropped.load(std::sync::atomic::Ordering::Relaxed)
     }
 
+    /// Records the batch writer could not write (their batch failed; each failure is
+    /// logged).
+    pub fn failed_records(&self) -> u64 {
+        self.failed.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// Queue a session's state snapshot behind everything queued before it, waiting for
+    /// room if the queue is full (a snapshot is not dropped). [`Store::flush`] makes it
+    /// durable.
+    pub async fn save_state(&self, row: StateRow) -> Result<(), StoreError> {
+        self.log_tx
+            .send(LogRecord::State(row))
+            .await
+            .map_err(|_| StoreError::WriterStopped)
+    }
+
+    /// [`Store::save_state`] from a thread outside the runtime (a session actor).
+    pub fn save_state_blocking(&self, row: StateRow) -> Result<(), StoreError> {
+        self.log_tx
+            .blocking_send(LogRecord::State(row))
+            .map_err(|_| StoreError::WriterStopped)
+    }
+
     /// Wait until every record queued so far is written (at shutdown).
     pub async fn flush(&self) {
         let (tx, rx) = tokio::sync::oneshot::channel();
         if self.log_tx.send(LogRecord::Flush(tx)).await.is_ok() {
+            self.flush_now.notify_one();
             let _ = tokio::time::timeout(Duration::from_secs(2), rx).await;
         }
     }
@@ -149,12 +189,32 @@ impl Store {
 }
 
 const LOG_QUEUE: usize = 65_536;
-const BATCH: usize = 2_000;
+const BATCH: usize = 16_384;
+/// How long the batch writer gathers records before it commits them (unless a flush
+/// asks sooner). Telemetry and the stimulation log are indexed by session, so every
+/// commit dirties a leaf page per streaming session whatever its size: committing what
+/// was queued as soon as it was made SQLite a quarter of the server's CPU at 100
+/// streaming sessions (`perf`, issue 20).
+const GATHER: Duration = Duration::from_millis(100);
+/// The write connection's page cache (KiB, as `PRAGMA cache_size` takes it negated):
+/// the leaf pages that 300 sessions append to stay in memory between commits.
+const WRITE_CACHE_KIB: i64 = 16 * 1024;
 
-async fn batch_writer(pool: SqlitePool, mut rx: tokio::sync::mpsc::Receiver<LogRecord>) {
+async fn batch_writer(
+    pool: SqlitePool,
+    mut rx: tokio::sync::mpsc::Receiver<LogRecord>,
+    flush_now: std::sync::Arc<tokio::sync::Notify>,
+    failed: std::sync::Arc<std::sync::atomic::AtomicU64>,
+) {
     let mut batch = Vec::with_capacity(BATCH);
     while let Some(first) = rx.recv().await {
         batch.push(first);
+        if !matches!(batch[0], LogRecord::Flush(_)) {
+            tokio::select! {
+                _ = tokio::time::sleep(GATHER) => {}
+                _ = flush_now.notified() => {}
+            }
+        }
         // Gather what else is queued, up to a batch, then write it in one transaction.
         while batch.len() < BATCH {
             match rx.try_recv() {
@@ -162,49 +222,73 @@ async fn batch_writer(pool: SqlitePool, mut rx: tokio::sync::mpsc::Receiver<LogR
                 Err(_) => break,
             }
         }
+        let records = batch.len() as u64;
         if let Err(e) = write_batch(&pool, &mut batch).await {
-            tracing::error!(error = %e, "writing telemetry and stimulation log failed");
+            tracing::error!(error = %e, records, "writing a batch of telemetry, stimulation log and session states failed");
+            failed.fetch_add(records, std::sync::atomic::Ordering::Relaxed);
         }
         batch.clear();
     }
 }
 
+/// Rows per INSERT: one statement for many rows costs the writer a fraction of one per
+/// row (300 streaming sessions log 18,000 rows/s); 8 parameters a row stays far below
+/// SQLite's 32,766 per statement.
+const ROWS_PER_INSERT: usize = 256;
+
 async fn write_batch(pool: &SqlitePool, batch: &mut Vec<LogRecord>) -> Result<(), sqlx::Error> {
-    let mut flushes = Vec::new();
-    let mut tx = pool.begin().await?;
+    let (mut telemetry, mut stimulation, mut flushes) = (Vec::new(), Vec::new(), Vec::new());
+    // The last snapshot of each session in the batch is the one that counts.
+    let mut states = std::collections::HashMap::new();
     for r in batch.drain(..) {
         match r {
-            LogRecord::Telemetry(t) => {
-                sqlx::query(
-                    "INSERT OR REPLACE INTO telemetry (session_id, update_index, t_s, wrist_json, \
-                     wrist_error_m, voluntary_share, u_json, latency_us) VALUES (?,?,?,?,?,?,?,?)",
-                )
-                .bind(&t.session_id)
-                .bind(t.update_index as i64)
-                .bind(t.t_s)
-                .bind(serde_json::to_string(&t.wrist_m).unwrap_or_default())
-                .bind(t.wrist_error_m)
-                .bind(t.voluntary_share)
-                .bind(serde_json::to_string(&t.u).unwrap_or_default())
-                .bind(t.latency_us as i64)
-                .execute(&mut *tx)
-                .await?;
-            }
-            LogRecord::Stimulation(s) => {
-                sqlx::query(
-                    "INSERT INTO stimulation_log (session_id, t_s, reason, commands_json, logged_at) \
-                     VALUES (?,?,?,?,?)",
-                )
-                .bind(&s.session_id)
-                .bind(s.t_s)
-                .bind(&s.reason)
-                .bind(&s.commands_json)
-                .bind(now_rfc3339())
-                .execute(&mut *tx)
-                .await?;
+            LogRecord::Telemetry(t) => telemetry.push(t),
+            LogRecord::Stimulation(s) => stimulation.push(s),
+            LogRecord::State(s) => {
+                states.insert(s.session_id.clone(), s);
             }
             LogRecord::Flush(done) => flushes.push(done),
         }
+    }
+    let mut tx = pool.begin().await?;
+    for rows in telemetry.chunks(ROWS_PER_INSERT) {
+        let mut q = sqlx::QueryBuilder::<sqlx::Sqlite>::new(
+            "INSERT OR REPLACE INTO telemetry (session_id, update_index, t_s, wrist_json, \
+             wrist_error_m, voluntary_share, u_json, latency_us) ",
+        );
+        q.push_values(rows, |mut b, t| {
+            b.push_bind(&t.session_id)
+                .push_bind(t.update_index as i64)
+                .push_bind(t.t_s)
+                .push_bind(serde_json::to_string(&t.wrist_m).unwrap_or_default())
+                .push_bind(t.wrist_error_m)
+                .push_bind(t.voluntary_share)
+                .push_bind(serde_json::to_string(&t.u).unwrap_or_default())
+                .push_bind(t.latency_us as i64);
+        });
+        q.build().execute(&mut *tx).await?;
+    }
+    let logged_at = now_rfc3339();
+    for rows in stimulation.chunks(ROWS_PER_INSERT) {
+        let mut q = sqlx::QueryBuilder::<sqlx::Sqlite>::new(
+            "INSERT INTO stimulation_log (session_id, t_s, reason, commands_json, logged_at) ",
+        );
+        q.push_values(rows, |mut b, s| {
+            b.push_bind(&s.session_id)
+                .push_bind(s.t_s)
+                .push_bind(&s.reason)
+                .push_bind(&s.commands_json)
+                .push_bind(&logged_at);
+        });
+        q.build().execute(&mut *tx).await?;
+    }
+    for s in states.values() {
+        sqlx::query("UPDATE sessions SET state_json = ?, counters_json = ? WHERE id = ?")
+            .bind(&s.state_json)
+            .bind(&s.counters_json)
+            .bind(&s.session_id)
+            .execute(&mut *tx)
+            .await?;
     }
     tx.commit().await?;
     for f in flushes {

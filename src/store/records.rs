@@ -1,7 +1,9 @@
 //! The rows of the store and the queries on them. Every read of a clinic's resource takes
 //! the caller's clinic id, so that another clinic's row is simply not found.
 
-use super::states::{JobStatus, ReachStatus, Role, SessionStatus};
+use super::states::{
+    JobProtocol, JobStatus, ReachPhase, ReachStatus, Role, SessionStatus, VersionProtocol,
+};
 use super::{Store, StoreError, now_rfc3339};
 use sqlx::FromRow;
 
@@ -65,7 +67,7 @@ pub struct VersionRow {
     pub parent_version_id: Option<String>,
     pub session_id: String,
     pub job_id: String,
-    pub protocol: String,
+    pub protocol: VersionProtocol,
     pub reason: String,
     pub data_hash: String,
     pub model_hash: String,
@@ -82,7 +84,7 @@ pub struct NewVersion {
     pub parent_version_id: Option<String>,
     pub session_id: String,
     pub job_id: String,
-    pub protocol: String,
+    pub protocol: VersionProtocol,
     pub reason: String,
     pub data_hash: String,
     pub model_hash: String,
@@ -97,7 +99,7 @@ pub struct JobRow {
     pub session_id: String,
     pub patient_id: String,
     pub status: JobStatus,
-    pub protocol: String,
+    pub protocol: JobProtocol,
     pub reason: String,
     pub parent_version_id: Option<String>,
     pub settings_json: String,
@@ -118,7 +120,7 @@ pub struct ReachRow {
     pub model_version_id: String,
     pub status: ReachStatus,
     pub request_json: String,
-    pub phase: String,
+    pub phase: ReachPhase,
     pub progress_done: i64,
     pub progress_total: i64,
     pub result_json: Option<String>,
@@ -136,6 +138,15 @@ pub struct AuditRow {
     pub action: String,
     pub target_id: Option<String>,
     pub detail_json: String,
+}
+
+/// A snapshot of a live session's simulator state and stream counters (as JSON), saved
+/// together so that a restart resumes both from the same moment.
+#[derive(Debug, Clone)]
+pub struct StateRow {
+    pub session_id: String,
+    pub state_json: String,
+    pub counters_json: String,
 }
 
 /// One control update, downsampled to the 30 Hz of the updates.
@@ -223,14 +234,6 @@ impl Store {
         .bind(limit)
         .fetch_all(&self.read)
         .await?)
-    }
-
-    pub async fn clinics(&self) -> R<Vec<ClinicRow>> {
-        Ok(
-            sqlx::query_as("SELECT * FROM clinics ORDER BY created_at, id")
-                .fetch_all(&self.read)
-                .await?,
-        )
     }
 
     pub async fn insert_key(
@@ -517,23 +520,6 @@ impl Store {
         Ok(())
     }
 
-    /// The simulator's state and the stream's counters, saved together so that a
-    /// restart resumes both from the same moment.
-    pub async fn set_session_state(
-        &self,
-        id: &str,
-        state_json: &str,
-        counters_json: &str,
-    ) -> R<()> {
-        sqlx::query("UPDATE sessions SET state_json = ?, counters_json = ? WHERE id = ?")
-            .bind(state_json)
-            .bind(counters_json)
-            .bind(id)
-            .execute(&self.write)
-            .await?;
-        Ok(())
-    }
-
     // ---- model versions ----
 
     /// The patient's versions after the version `after` (oldest first), at most `limit`.
@@ -615,7 +601,7 @@ impl Store {
         .bind(&j.session_id)
         .bind(&j.patient_id)
         .bind(j.status)
-        .bind(&j.protocol)
+        .bind(j.protocol)
         .bind(&j.reason)
         .bind(&j.parent_version_id)
         .bind(&j.settings_json)
@@ -721,7 +707,7 @@ impl Store {
         .bind(&v.parent_version_id)
         .bind(&v.session_id)
         .bind(&v.job_id)
-        .bind(&v.protocol)
+        .bind(v.protocol)
         .bind(&v.reason)
         .bind(&v.data_hash)
         .bind(&v.model_hash)
@@ -736,7 +722,7 @@ impl Store {
         )
         .bind(&v.id)
         .bind(&now)
-        .bind(&v.protocol)
+        .bind(v.protocol)
         .bind(&v.reason)
         .bind(&v.job_id)
         .execute(&mut *tx)
@@ -795,7 +781,7 @@ impl Store {
     pub async fn insert_reach(&self, r: &ReachRow) -> R<()> {
         sqlx::query(
             "INSERT INTO reaching_runs (id, clinic_id, session_id, model_version_id, status, \
-             request_json, created_at) VALUES (?,?,?,?,?,?,?)",
+             request_json, phase, created_at) VALUES (?,?,?,?,?,?,?,?)",
         )
         .bind(&r.id)
         .bind(&r.clinic_id)
@@ -803,6 +789,7 @@ impl Store {
         .bind(&r.model_version_id)
         .bind(r.status)
         .bind(&r.request_json)
+        .bind(r.phase)
         .bind(&r.created_at)
         .execute(&self.write)
         .await?;
@@ -819,7 +806,13 @@ impl Store {
         )
     }
 
-    pub async fn reach_progress(&self, id: &str, phase: &str, done: usize, total: usize) -> R<()> {
+    pub async fn reach_progress(
+        &self,
+        id: &str,
+        phase: ReachPhase,
+        done: usize,
+        total: usize,
+    ) -> R<()> {
         sqlx::query(
             "UPDATE reaching_runs SET phase = ?, progress_done = ?, progress_total = ? WHERE id = ?",
         )

@@ -110,3 +110,68 @@ text_enum! {
         Cancelled = "cancelled",
     }
 }
+
+text_enum! {
+    /// What an identification job runs (`ident_jobs.protocol`): `full` or `reident` when
+    /// it starts; a re-identification names the protocol it kept (`reduced` or `full`)
+    /// when it succeeds.
+    JobProtocol {
+        /// The thesis's protocol on the whole grid (Table 5.2).
+        Full = "full",
+        /// A re-identification: the reduced protocol, or the full one if its check
+        /// targets ask for it (`ident::reident`).
+        Reident = "reident",
+        Reduced = "reduced",
+    }
+}
+
+text_enum! {
+    /// The protocol a model version was identified with (`model_versions.protocol`,
+    /// checked by the trigger `model_versions_protocol`: the table is immutable, so its
+    /// CHECK list cannot be widened in place).
+    VersionProtocol {
+        Full = "full",
+        Reduced = "reduced",
+    }
+}
+
+impl From<VersionProtocol> for JobProtocol {
+    fn from(p: VersionProtocol) -> JobProtocol {
+        match p {
+            VersionProtocol::Full => JobProtocol::Full,
+            VersionProtocol::Reduced => JobProtocol::Reduced,
+        }
+    }
+}
+
+impl From<crate::ident::reident::ProtocolRun> for VersionProtocol {
+    fn from(p: crate::ident::reident::ProtocolRun) -> VersionProtocol {
+        match p {
+            crate::ident::reident::ProtocolRun::Full => VersionProtocol::Full,
+            crate::ident::reident::ProtocolRun::Reduced => VersionProtocol::Reduced,
+        }
+    }
+}
+
+text_enum! {
+    /// What a reaching run is doing (`reaching_runs.phase`).
+    ReachPhase {
+        /// Waiting for the job slot.
+        Queued = "queued",
+        /// Building the feasibility map (`progress_done` of `progress_total` points).
+        FeasibilityMap = "feasibility_map",
+        /// The map is built: the reach itself runs.
+        Reaching = "reaching",
+    }
+}
+
+impl ReachPhase {
+    /// The phase that `done` of `total` map points means.
+    pub fn of_progress(done: usize, total: usize) -> ReachPhase {
+        match total {
+            0 => ReachPhase::Queued,
+            t if done >= t => ReachPhase::Reaching,
+            _ => ReachPhase::FeasibilityMap,
+        }
+    }
+}

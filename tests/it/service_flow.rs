@@ -713,9 +713,18 @@ async fn cancelled_job_stops_and_a_reaching_run_reports_its_result() {
         )
         .await;
     let run_id = run["id"].as_str().unwrap().to_string();
+    // The phase is one of the schema's values, and it only moves forward.
+    let phases = ["queued", "feasibility_map", "reaching"];
+    let mut phase = 0;
     let run = loop {
         let (s, r) = rest.get(&format!("/v1/reaching-runs/{run_id}")).await;
         assert_eq!(s, 200, "{r}");
+        let now = phases
+            .iter()
+            .position(|p| r["phase"] == *p)
+            .unwrap_or_else(|| panic!("unknown phase in {r}"));
+        assert!(now >= phase, "the phase went back: {r}");
+        phase = now;
         if r["status"] != "running" {
             break r;
         }

@@ -3,13 +3,19 @@
 //! refused by the database and none the database allows is unknown to the code.
 
 use crate::service_common::TempDir;
-use fesarm::store::{JobStatus, ReachStatus, Role, SessionStatus, Store};
+use fesarm::store::{
+    JobProtocol, JobStatus, ReachPhase, ReachStatus, Role, SessionStatus, Store, VersionProtocol,
+};
 
 /// The values of `CHECK (column IN ('a', 'b', ...))` in a table's stored SQL.
 fn check_list(table_sql: &str, column: &str) -> Vec<String> {
-    let open = format!("CHECK ({column} IN (");
+    in_list(table_sql, &format!("CHECK ({column} IN ("))
+}
+
+/// The values of the list that follows `open` (up to its closing parenthesis).
+fn in_list(table_sql: &str, open: &str) -> Vec<String> {
     let start = table_sql
-        .find(&open)
+        .find(open)
         .unwrap_or_else(|| panic!("no `{open}` in {table_sql}"))
         + open.len();
     let end = start + table_sql[start..].find(')').unwrap();
@@ -27,35 +33,81 @@ async fn every_state_enum_matches_its_check_list() {
     let pool = sqlx::SqlitePool::connect(&format!("sqlite://{}", db.display()))
         .await
         .unwrap();
-    let sql = |table: &'static str| {
+    let schema = |kind: &'static str, name: &'static str| {
         let pool = pool.clone();
         async move {
             sqlx::query_scalar::<_, String>(
-                "SELECT sql FROM sqlite_schema WHERE type = 'table' AND name = ?",
+                "SELECT sql FROM sqlite_schema WHERE type = ? AND name = ?",
             )
-            .bind(table)
+            .bind(kind)
+            .bind(name)
             .fetch_one(&pool)
             .await
             .unwrap()
         }
     };
     let names = |all: Vec<&'static str>| all.into_iter().map(String::from).collect::<Vec<_>>();
+    /// The values of a text enum, in its order.
+    fn values<T: Copy>(all: &[T], text: fn(T) -> &'static str) -> Vec<&'static str> {
+        all.iter().map(|v| text(*v)).collect()
+    }
+    let checked: [(&str, &str, Vec<&str>); 6] = [
+        ("api_keys", "role", values(Role::ALL, Role::as_str)),
+        (
+            "sessions",
+            "status",
+            values(SessionStatus::ALL, SessionStatus::as_str),
+        ),
+        (
+            "ident_jobs",
+            "status",
+            values(JobStatus::ALL, JobStatus::as_str),
+        ),
+        (
+            "reaching_runs",
+            "status",
+            values(ReachStatus::ALL, ReachStatus::as_str),
+        ),
+        (
+            "reaching_runs",
+            "phase",
+            values(ReachPhase::ALL, ReachPhase::as_str),
+        ),
+        (
+            "ident_jobs",
+            "protocol",
+            values(JobProtocol::ALL, JobProtocol::as_str),
+        ),
+    ];
+    for (table, column, enum_values) in checked {
+        let table_sql = schema("table", table).await;
+        assert_eq!(
+            check_list(&table_sql, column),
+            names(enum_values),
+            "{table}.{column}"
+        );
+    }
+    // Model versions are immutable: a trigger checks their protocol.
+    let trigger = schema("trigger", "model_versions_protocol").await;
     assert_eq!(
-        check_list(&sql("api_keys").await, "role"),
-        names(Role::ALL.iter().map(|r| r.as_str()).collect())
+        in_list(&trigger, "NEW.protocol NOT IN ("),
+        names(values(VersionProtocol::ALL, VersionProtocol::as_str))
     );
-    assert_eq!(
-        check_list(&sql("sessions").await, "status"),
-        names(SessionStatus::ALL.iter().map(|r| r.as_str()).collect())
-    );
-    assert_eq!(
-        check_list(&sql("ident_jobs").await, "status"),
-        names(JobStatus::ALL.iter().map(|r| r.as_str()).collect())
-    );
-    assert_eq!(
-        check_list(&sql("reaching_runs").await, "status"),
-        names(ReachStatus::ALL.iter().map(|r| r.as_str()).collect())
-    );
+    let refused = sqlx::raw_sql(
+        "INSERT INTO clinics VALUES ('cli_1', 'A', 't');
+         INSERT INTO patients (id, clinic_id, name, safety_limits_json, recruitment_json,
+             stim_groups_json, emg_json, created_at, updated_at)
+             VALUES ('pat_1', 'cli_1', 'p', '{}', '[]', '[]', '{}', 't', 't');
+         INSERT INTO sessions (id, clinic_id, patient_id, ordinal, config_json, opened_at)
+             VALUES ('ses_1', 'cli_1', 'pat_1', 1, '{}', 't');
+         INSERT INTO model_versions (id, clinic_id, patient_id, session_id, job_id, protocol,
+             reason, data_hash, model_hash, metrics_json, ident_json, created_at)
+             VALUES ('mv_1', 'cli_1', 'pat_1', 'ses_1', 'job_1', 'reident', 'r', 'd', 'm', '{}', '{}', 't');",
+    )
+    .execute(&pool)
+    .await
+    .unwrap_err();
+    assert!(refused.to_string().contains("full or reduced"), "{refused}");
     // serde spells them as the database does.
     for s in SessionStatus::ALL {
         assert_eq!(
@@ -92,7 +144,14 @@ async fn a_first_release_database_migrates_with_its_rows() {
              reason, data_hash, model_hash, metrics_json, ident_json, created_at)
              VALUES ('mv_1', 'cli_1', 'pat_1', 'ses_1', 'job_1', 'full', 'r', 'd', 'm', '{}', '{}', 't');
          INSERT INTO reaching_runs (id, clinic_id, session_id, model_version_id, status,
-             request_json, created_at) VALUES ('rch_1', 'cli_1', 'ses_1', 'mv_1', 'failed', '{}', 't');",
+             request_json, created_at) VALUES ('rch_1', 'cli_1', 'ses_1', 'mv_1', 'failed', '{}', 't');
+         INSERT INTO reaching_runs (id, clinic_id, session_id, model_version_id, status,
+             request_json, phase, progress_done, progress_total, created_at)
+             VALUES ('rch_2', 'cli_1', 'ses_1', 'mv_1', 'running', '{}', 'feasibility map', 3, 10, 't'),
+                    ('rch_3', 'cli_1', 'ses_1', 'mv_1', 'succeeded', '{}', 'feasibility map', 10, 10, 't');
+         INSERT INTO ident_jobs (id, clinic_id, session_id, patient_id, status, protocol, reason,
+             settings_json, created_at)
+             VALUES ('job_2', 'cli_1', 'ses_1', 'pat_1', 'failed', 'reident', 'r', '{}', 't');",
     )
     .execute(&pool)
     .await
@@ -129,6 +188,24 @@ async fn a_first_release_database_migrates_with_its_rows() {
     assert_eq!(keys[0].session_id.as_deref(), Some("ses_1"));
     let r = store.reach("cli_1", "rch_1").await.unwrap().unwrap();
     assert_eq!(r.status, ReachStatus::Failed);
+    assert_eq!(r.phase, ReachPhase::Queued);
+    let phases = [
+        ("rch_2", ReachPhase::FeasibilityMap),
+        ("rch_3", ReachPhase::Reaching),
+    ];
+    for (id, phase) in phases {
+        assert_eq!(
+            store.reach("cli_1", id).await.unwrap().unwrap().phase,
+            phase
+        );
+    }
+    let job = store.job("cli_1", "job_2").await.unwrap().unwrap();
+    assert_eq!(job.protocol, JobProtocol::Reident);
+    let versions = store
+        .versions_page("cli_1", "pat_1", None, 10)
+        .await
+        .unwrap();
+    assert_eq!(versions[0].protocol, VersionProtocol::Full);
     store.close().await;
     let pool = sqlx::SqlitePool::connect(&url).await.unwrap();
     let broken: Vec<(String,)> = sqlx::query_as("PRAGMA foreign_key_check")
