@@ -175,15 +175,6 @@ struct PatientSettings {
     profile: Option<serde_json::Value>,
 }
 
-/// A closed session's state and counters, as the store saves them.
-fn state_row(h: &SessionHandle, state: &EngineState) -> crate::store::StateRow {
-    crate::store::StateRow {
-        session_id: h.id.clone(),
-        state_json: serde_json::to_string(state).unwrap_or_default(),
-        counters_json: h.counters.to_json(),
-    }
-}
-
 fn corrupt(what: &str, e: impl std::fmt::Display) -> ApiError {
     ApiError::Internal(format!("stored `{what}` is invalid: {e}"))
 }
@@ -394,22 +385,12 @@ impl Service {
             .collect();
         for h in handles {
             let (reply, rx) = oneshot::channel();
+            // The actor queues its final state before it answers.
             if h.tx.send(Msg::Close { reply }).await.is_ok() {
-                if let Ok(state) = rx.await {
-                    self.save_closed_state(&h, &state).await;
-                }
+                let _ = rx.await;
             }
         }
         self.store.flush().await;
-    }
-
-    /// The state a closing actor handed back, with the stream counters: logged and
-    /// counted if the write fails (nobody is left to answer).
-    async fn save_closed_state(&self, h: &SessionHandle, state: &EngineState) {
-        if let Err(e) = self.store.save_state(state_row(h, state)).await {
-            tracing::error!(session = %h.id, error = %e, "saving the session state failed");
-            self.metrics.store_error("save_state");
-        }
     }
 
     /// Readiness: the store answers and every migration is applied.

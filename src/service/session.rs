@@ -106,9 +106,10 @@ pub enum Msg {
         recruitment: Recruitment,
         reply: oneshot::Sender<Result<(), EngineError>>,
     },
-    /// Stop, save and end the thread.
+    /// Stop, queue the final state for the store and end the thread (answered once the
+    /// state is queued: a [`Store::flush`] then makes it durable).
     Close {
-        reply: oneshot::Sender<EngineState>,
+        reply: oneshot::Sender<()>,
     },
 }
 
@@ -471,9 +472,8 @@ fn run(mut init: ActorInit, mut rx: mpsc::Receiver<Msg>) {
                 Msg::Close { reply } => {
                     let commands = engine.stop();
                     log_stimulation(&init, engine.t_s(), "close", &commands);
-                    let st = engine.state();
-                    save_state(&init, &st);
-                    let _ = reply.send(st);
+                    save_state(&init, &engine.state());
+                    let _ = reply.send(());
                     return;
                 }
             }
@@ -518,15 +518,7 @@ fn serve_faulted(mut rx: mpsc::Receiver<Msg>, fault: String) {
                 let _ = reply.send(Ok(()));
             }
             Msg::Close { reply } => {
-                let _ = reply.send(EngineState {
-                    x: Vec::new(),
-                    t_s: 0.0,
-                    steps: 0,
-                    updates: 0,
-                    samples: 0,
-                    placed: false,
-                    fitness: Vec::new(),
-                });
+                let _ = reply.send(());
                 return;
             }
         }

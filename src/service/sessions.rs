@@ -304,13 +304,18 @@ impl Service {
             .store
             .patient(&caller.clinic_id, &row.patient_id)
             .await?;
-        let (groups, emg) = match &patient {
-            Some(p) => {
-                let s = decode_patient(p)?;
-                (s.groups, s.emg)
-            }
-            None => (Vec::new(), EmgSetup::default_for(&[])),
-        };
+        self.session_view(&row, &session_setup(patient.as_ref())?)
+            .await
+    }
+
+    /// A session as the API shows it: its row, its patient's stimulation and EMG set-up,
+    /// and the live state of its actor.
+    async fn session_view(
+        &self,
+        row: &SessionRow,
+        (groups, emg): &(Vec<String>, EmgSetup),
+    ) -> Result<Session, ApiError> {
+        let id = row.id.as_str();
         let cfg: SessionConfig =
             serde_json::from_str(&row.config_json).map_err(|e| corrupt("config", e))?;
         let handle = if row.status == SessionStatus::Closed {
@@ -345,7 +350,7 @@ impl Service {
             fault,
             opened_at: row.opened_at.clone(),
             closed_at: row.closed_at.clone(),
-            stim_groups: groups,
+            stim_groups: groups.clone(),
             emg_channels: emg.channel_groups.len(),
             emg_fs_hz: emg.fs_hz,
             assist_gain: cfg.assist_gain,
@@ -378,7 +383,7 @@ impl Service {
     ) -> Result<Page<Session>, ApiError> {
         Self::require_staff(caller)?;
         let size = page.page_size()?;
-        self.patient_row(caller, patient_id).await?;
+        let setup = session_setup(Some(&self.patient_row(caller, patient_id).await?))?;
         if let Some(a) = &page.after {
             match self.store.session(&caller.clinic_id, a).await? {
                 Some(s) if s.patient_id == patient_id => {}
@@ -402,7 +407,7 @@ impl Service {
         let page = Page::of(rows, size, |r| r.id.clone());
         let mut items = Vec::with_capacity(page.items.len());
         for r in &page.items {
-            items.push(self.get_session(caller, &r.id).await?);
+            items.push(self.session_view(r, &setup).await?);
         }
         Ok(Page {
             items,
@@ -419,8 +424,8 @@ impl Service {
             )));
         }
         if let Some(h) = self.handle(id)? {
-            if let Ok(state) = self.ask(&h, |reply| Msg::Close { reply }).await {
-                self.store.save_state(super::state_row(&h, &state)).await?;
+            // The actor queues its final state (and counters) before it answers.
+            if self.ask(&h, |reply| Msg::Close { reply }).await.is_ok() {
                 self.store.flush().await;
             }
             let mut m = self.registry()?;
@@ -449,4 +454,16 @@ impl Service {
     pub async fn stop_stimulation(&self, h: &SessionHandle, reason: StopReason) -> Option<Stopped> {
         self.ask(h, |reply| Msg::Stop { reason, reply }).await.ok()
     }
+}
+
+/// The stimulation groups and EMG set-up a session shows: its patient's (none if the
+/// patient row is gone).
+fn session_setup(patient: Option<&PatientRow>) -> Result<(Vec<String>, EmgSetup), ApiError> {
+    Ok(match patient {
+        Some(p) => {
+            let s = decode_patient(p)?;
+            (s.groups, s.emg)
+        }
+        None => (Vec::new(), EmgSetup::default_for(&[])),
+    })
 }

@@ -8,7 +8,7 @@
 //! (`fesarm admin`) that write to the same file. High-rate records (telemetry, the
 //! stimulation log) go through [`Store::log`], a channel into one task that writes them
 //! in batches, so that a control tick never waits for the disk; the sessions' state
-//! snapshots take the same queue ([`Store::save_state`]), in order, so that 300 sessions
+//! snapshots take the same queue ([`Store::save_state_blocking`]), in order, so that 300 sessions
 //! saving once a second are one commit per batch instead of 300 (they saturated the one
 //! write connection, and a read behind them timed out after 30 s: issue 20).
 
@@ -153,16 +153,8 @@ impl Store {
     }
 
     /// Queue a session's state snapshot behind everything queued before it, waiting for
-    /// room if the queue is full (a snapshot is not dropped). [`Store::flush`] makes it
-    /// durable.
-    pub async fn save_state(&self, row: StateRow) -> Result<(), StoreError> {
-        self.log_tx
-            .send(LogRecord::State(row))
-            .await
-            .map_err(|_| StoreError::WriterStopped)
-    }
-
-    /// [`Store::save_state`] from a thread outside the runtime (a session actor).
+    /// room if the queue is full (this one is not dropped); from a thread outside the
+    /// runtime (a session actor). [`Store::flush`] makes it durable.
     pub fn save_state_blocking(&self, row: StateRow) -> Result<(), StoreError> {
         self.log_tx
             .blocking_send(LogRecord::State(row))
@@ -222,7 +214,10 @@ async fn batch_writer(
                 Err(_) => break,
             }
         }
-        let records = batch.len() as u64;
+        let records = batch
+            .iter()
+            .filter(|r| !matches!(r, LogRecord::Flush(_)))
+            .count() as u64;
         if let Err(e) = write_batch(&pool, &mut batch).await {
             tracing::error!(error = %e, records, "writing a batch of telemetry, stimulation log and session states failed");
             failed.fetch_add(records, std::sync::atomic::Ordering::Relaxed);
