@@ -428,18 +428,22 @@ impl<'k> StaticController<'k> {
     /// [`Self::update`], and the stimulation that, added to the voluntary excitation
     /// `u_voluntary` the patient already makes (v = g·û_vol per group), gives τ_d: the
     /// EMG-influenced layer of §6.3, u_fes = b + δ with the per-group answer b =
-    /// max(u_required − v, 0) ([`super::assist`]) and δ = argmin ‖R̂ δ − (τ_d − R̂ (b +
-    /// v))‖² + λ‖δ‖² over 0 ≤ δ ≤ min(u_max, 1 − v) − b: more stimulation only where the
-    /// voluntary excitation goes beyond u_required and its torque needs countering.
+    /// max(u_required − v, 0) ([`super::assist`]) and δ = argmin ‖R̂ δ + R̂ max(v −
+    /// u_required, 0)‖² + λ‖δ‖² over 0 ≤ δ ≤ min(u_max, 1 − v) − b: more stimulation
+    /// only where the voluntary excitation goes beyond u_required and its torque needs
+    /// countering. Without voluntary excitation, u_fes = u_required exactly.
     ///
     /// Measured on a service session of the default arm and profile (the streamed EMG
-    /// drives the simulated arm, issue 19), median wrist error, quiet EMG 4.1–4.3 mm:
-    /// b alone leaves a voluntary contraction of a group that the goal does not need
-    /// uncountered (300 ms bursts of 10 % MVC on every channel each second: 15.6 mm); the
-    /// whole solve in torque space, argmin ‖R̂ u − (τ_d − R̂ v)‖², redistributes the
-    /// stimulation over groups the hold was not found with, and a cooperative patient's
-    /// hold ran away (27 mm median, 230 mm after 6 s); b + δ: bursts 12.1 mm,
-    /// cooperative 9.3 mm.
+    /// drives the simulated arm, issue 19), median wrist error with 300 ms bursts of
+    /// 10 % MVC on every channel each second, against quiet EMG (2 % MVC): b alone
+    /// leaves a voluntary contraction of a group that the goal does not need
+    /// uncountered (15.4 mm against 3.6); the whole solve in torque space, argmin ‖R̂ u −
+    /// (τ_d − R̂ v)‖², redistributes the stimulation over groups the hold was not found
+    /// with, and a cooperative patient's hold runs away (228 mm); b + δ: 4.7 mm against
+    /// 3.5, cooperative 5.6 mm. δ takes the hold's λ: at λ = 2 the bursts cost 9.4 mm,
+    /// at 200 8.2 mm. (δ used to re-solve the hold's own regularised
+    /// residual as well, a second solve even with no voluntary excitation: bursts
+    /// 7.9 mm against 3.6.)
     pub fn update_with_voluntary(
         &mut self,
         plant: &Plant,
@@ -463,15 +467,18 @@ impl<'k> StaticController<'k> {
         }
         let plain = self.update(plant, q, goal, dt_s)?;
         // The per-group answer first, then only what it leaves: the torque of the
-        // voluntary excitation beyond u_required, countered by more stimulation.
+        // voluntary excitation beyond u_required (b + v − u_required = max(v −
+        // u_required, 0)), countered by more stimulation. Without such excess δ = 0, and
+        // the hold is the plain update's.
         let mut base = vec![0.0; plain.u.len()];
-        let mut tau = self.tau.clone();
+        let mut tau = DVector::zeros(4);
         let mut room = self.u_max.clone();
         for (g, &v) in u_voluntary.iter().enumerate() {
             let v = v.clamp(0.0, 1.0);
             base[g] = (plain.u[g] - v).max(0.0);
+            let excess = (v - plain.u[g]).max(0.0);
             for k in 0..4 {
-                tau[k] -= self.r[(k, g)] * (base[g] + v);
+                tau[k] -= self.r[(k, g)] * excess;
             }
             room[g] = (room[g].min(1.0 - v) - base[g]).max(0.0);
         }

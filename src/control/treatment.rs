@@ -193,6 +193,13 @@ pub struct IntentContext<'c> {
 /// [`VirtualPatient`] degrades it (capacity, delay, noise, co-activation). `()` is none.
 pub trait IntentSource {
     fn intent(&mut self, cx: &IntentContext<'_>, out: &mut [f64]) -> Result<(), ControlError>;
+
+    /// Whether [`Self::intent`] writes the voluntary excitation itself, as electrodes
+    /// record it, rather than an intent: the patient then applies it as it is, within
+    /// capacity ([`VirtualPatient::step_recorded`]).
+    fn recorded(&self) -> bool {
+        false
+    }
 }
 
 impl IntentSource for () {
@@ -203,11 +210,12 @@ impl IntentSource for () {
 }
 
 /// The streamed EMG as the simulated patient's own effort (issue 19: EMG credited is EMG
-/// applied). Each group's û_vol is divided by its elements' voluntary capacity, so that
-/// the patient's capacity × intent, the voluntary excitation the arm then makes, is û_vol
-/// itself (up to the capacity, which a real paretic muscle's EMG cannot pass either),
-/// with the profile's drive delay, noise and co-activation on top. With measured
-/// kinematics the real arm makes the effort and the simulator only shadows it: no intent.
+/// applied): each element of a group makes the group's û_vol, up to its voluntary
+/// capacity, at the moment the EMG reports it. EMG records the excitation that the
+/// drive's delay, noise and co-activation have already shaped (the simulated
+/// electrodes of `control::therapy` record it after them), so none is applied again: a
+/// burst of EMG is a burst of effort at once, not 100 ms later. With measured kinematics
+/// the real arm makes the effort and the simulator only shadows it: no intent.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct EmgIntent;
 
@@ -219,18 +227,16 @@ impl IntentSource for EmgIntent {
         }
         for (elements, &u) in cx.group_elements.iter().zip(cx.u_vol) {
             for &e in elements {
-                let capacity = cx.patient.map_or(1.0, |p| p.capacity(e));
-                let want = if capacity > 0.0 {
-                    (u.max(0.0) / capacity).min(1.0)
-                } else {
-                    0.0
-                };
                 if let Some(o) = out.get_mut(e) {
-                    *o = o.max(want);
+                    *o = o.max(u.clamp(0.0, 1.0));
                 }
             }
         }
         Ok(())
+    }
+
+    fn recorded(&self) -> bool {
+        true
     }
 }
 
@@ -993,11 +999,17 @@ impl<'a> TreatmentLoop<'a> {
             self.s.aux_left -= 1;
         }
         let plant = self.plant;
+        let recorded = self.intent.recorded();
         let s = &mut self.s;
         let stepped = match s.patient.as_mut() {
             Some(p) => {
                 let sdot = &s.stepper.xdot[plant.layout().s()];
-                match p.step(&s.intent_elements, &s.u_elements, sdot, &mut s.u_plant) {
+                let drive = if recorded {
+                    VirtualPatient::step_recorded
+                } else {
+                    VirtualPatient::step
+                };
+                match drive(p, &s.intent_elements, &s.u_elements, sdot, &mut s.u_plant) {
                     Ok(()) => s.stepper.step(plant, &s.u_plant, &loads),
                     Err(e) => {
                         let why = format!("the virtual patient: {e}");

@@ -155,9 +155,60 @@ impl VirtualPatient {
         fibre_velocity_per_s: &[f64],
         out: &mut [f64],
     ) -> Result<(), PhysioError> {
+        self.check_step(("intent", intent), stim, fibre_velocity_per_s, out)?;
+        let p = &self.profile;
+        let delayed_intent = self.intent_line.push(intent);
+        // Voluntary drive: capacity × delayed intent × (1 + OU noise), plus co-activation.
+        let alpha = (-self.h_s / p.drive.noise_tau_s).exp();
+        let kick = p.drive.noise_sd * (1.0 - alpha * alpha).sqrt();
+        let mut effort: f64 = 0.0;
+        for i in 0..self.elements.len() {
+            self.noise[i] = alpha * self.noise[i] + kick * self.rng.normal();
+            let v = self.elements[i].capacity * delayed_intent[i].clamp(0.0, 1.0);
+            effort = effort.max(v);
+            self.voluntary[i] = v * (1.0 + self.noise[i]);
+        }
+        for i in 0..self.elements.len() {
+            if self.coactivated[i] {
+                self.voluntary[i] += p.drive.coactivation * effort;
+            }
+            self.voluntary[i] = self.voluntary[i].clamp(0.0, 1.0);
+        }
+        self.finish_step(stim, fibre_velocity_per_s, out);
+        Ok(())
+    }
+
+    /// [`Self::step`] with the patient's voluntary excitation itself, as EMG electrodes
+    /// record it, in place of an intent: the drive's delay, noise and co-activation are
+    /// already behind a recording (the simulated electrodes of `control::therapy` record
+    /// [`Self::own_excitation`], after them), so they are not applied again; each element
+    /// stays within its voluntary capacity, which a paretic muscle's EMG cannot pass
+    /// either. Reflexes and fatigue act as in [`Self::step`].
+    pub fn step_recorded(
+        &mut self,
+        voluntary: &[f64],
+        stim: &[f64],
+        fibre_velocity_per_s: &[f64],
+        out: &mut [f64],
+    ) -> Result<(), PhysioError> {
+        self.check_step(("voluntary", voluntary), stim, fibre_velocity_per_s, out)?;
+        for (i, v) in voluntary.iter().enumerate() {
+            self.voluntary[i] = v.clamp(0.0, self.elements[i].capacity.clamp(0.0, 1.0));
+        }
+        self.finish_step(stim, fibre_velocity_per_s, out);
+        Ok(())
+    }
+
+    fn check_step(
+        &self,
+        drive: (&str, &[f64]),
+        stim: &[f64],
+        fibre_velocity_per_s: &[f64],
+        out: &[f64],
+    ) -> Result<(), PhysioError> {
         let n = self.elements.len();
         for (field, v) in [
-            ("intent", intent),
+            drive,
             ("stim", stim),
             ("fibre_velocity_per_s", fibre_velocity_per_s),
         ] {
@@ -181,26 +232,16 @@ impl VirtualPatient {
                 got: out.len(),
             });
         }
+        Ok(())
+    }
+
+    /// Reflexes, fatigue and the plant's excitation, once `self.voluntary` is set.
+    fn finish_step(&mut self, stim: &[f64], fibre_velocity_per_s: &[f64], out: &mut [f64]) {
         let p = &self.profile;
-        let delayed_intent = self.intent_line.push(intent);
         let delayed_velocity = self.velocity_line.push(fibre_velocity_per_s);
-        // Voluntary drive: capacity × delayed intent × (1 + OU noise), plus co-activation.
-        let alpha = (-self.h_s / p.drive.noise_tau_s).exp();
-        let kick = p.drive.noise_sd * (1.0 - alpha * alpha).sqrt();
-        let mut effort: f64 = 0.0;
-        for i in 0..n {
-            self.noise[i] = alpha * self.noise[i] + kick * self.rng.normal();
-            let v = self.elements[i].capacity * delayed_intent[i].clamp(0.0, 1.0);
-            effort = effort.max(v);
-            self.voluntary[i] = v * (1.0 + self.noise[i]);
-        }
         let s = &p.spasticity;
         let f = &p.fatigue;
-        for i in 0..n {
-            if self.coactivated[i] {
-                self.voluntary[i] += p.drive.coactivation * effort;
-            }
-            self.voluntary[i] = self.voluntary[i].clamp(0.0, 1.0);
+        for i in 0..self.elements.len() {
             self.reflex[i] = if self.spastic[i] {
                 (s.gain_s * (delayed_velocity[i] - s.threshold_per_s).max(0.0))
                     .min(s.max_excitation)
@@ -218,6 +259,5 @@ impl VirtualPatient {
             // steady active force by μ (Riener's multiplicative fitness).
             out[i] = self.fitness[i] * total;
         }
-        Ok(())
     }
 }

@@ -211,6 +211,36 @@ fn voluntary_drive_is_capacity_times_delayed_intent_plus_flexor_coactivation() {
 }
 
 #[test]
+fn a_recorded_voluntary_excitation_acts_at_once_within_capacity() {
+    let profile = PatientProfile::default();
+    let (model, mut patient) = rested(&profile);
+    let n = model.muscles.len();
+    let triceps = elements_of(&model, "triceps")[0];
+    let biceps = elements_of(&model, "biceps")[0];
+    let cap = profile.groups["triceps"].capacity;
+    assert!(cap < 0.9, "the default triceps is paretic: capacity {cap}");
+    let mut recorded = vec![0.0; n];
+    recorded[triceps] = 0.9;
+    let (zeros, mut out) = (vec![0.0; n], vec![0.0; n]);
+    patient
+        .step_recorded(&recorded, &zeros, &zeros, &mut out)
+        .expect("valid");
+    // No drive delay, no noise, no co-activation added: the recording already has them.
+    assert_eq!(patient.voluntary()[triceps], cap, "capped at the capacity");
+    assert_eq!(patient.voluntary()[biceps], 0.0);
+    assert!((out[triceps] - cap).abs() < 1e-4, "rested: μ ≈ 1");
+    recorded[triceps] = 0.5 * cap;
+    patient
+        .step_recorded(&recorded, &zeros, &zeros, &mut out)
+        .expect("valid");
+    assert_eq!(patient.voluntary()[triceps], 0.5 * cap);
+    let err = patient
+        .step_recorded(&recorded[1..], &zeros, &zeros, &mut out)
+        .unwrap_err();
+    assert!(err.to_string().contains("voluntary"), "{err}");
+}
+
+#[test]
 fn drift_follows_the_recovery_trend_and_is_seeded() {
     let start = PatientProfile::default();
     let mut p = start.clone();

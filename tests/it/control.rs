@@ -222,6 +222,58 @@ fn the_static_controller_holds_where_the_relaxed_arm_falls() {
     assert_eq!(back, map);
 }
 
+/// The EMG-influenced layer (`StaticController::update_with_voluntary`): credited effort
+/// replaces stimulation group by group, and only a group's effort beyond what the goal
+/// needs from it is countered by more stimulation elsewhere.
+#[test]
+fn the_emg_layer_counters_only_voluntary_excess() {
+    let plant = plant();
+    let k = ArmKnowledge::new(identified(), &plant).unwrap();
+    let eq = plant.passive_equilibrium(None).unwrap();
+    let mut q = eq.x[..plant.ndof()].to_vec();
+    q[plant.elbow_dof()] = 1.2; // flexed against gravity: the hold needs stimulation
+    let q = q.as_slice();
+    let goal = fesarm::control::statics::goal_at(&plant, q);
+    let m = k.ngroups();
+    let mut ctl = StaticController::new(&k, ControllerSettings::default()).unwrap();
+    // No effort: the hold's own answer, unchanged.
+    let (plain, u_fes) = ctl
+        .update_with_voluntary(&plant, q, &goal, 0.0, &vec![0.0; m])
+        .unwrap();
+    assert_eq!(u_fes, plain.u);
+    assert!(
+        plain.u.iter().any(|&u| u > 0.01),
+        "the hold stimulates: {:?}",
+        plain.u
+    );
+    // Effort equal to what each group needs: no stimulation at all.
+    let (plain, u_fes) = ctl
+        .update_with_voluntary(&plant, q, &goal, 0.0, &plain.u)
+        .unwrap();
+    assert!(u_fes.iter().all(|&u| u.abs() < 1e-12), "{u_fes:?}");
+    // Effort in a group the hold does not use: every other group keeps at least its own
+    // answer, and some get more, to counter it.
+    let idle = plain
+        .u
+        .iter()
+        .position(|&u| u < 1e-9)
+        .expect("the hold leaves a group idle");
+    let mut effort = vec![0.0; m];
+    effort[idle] = 0.2;
+    let (plain, u_fes) = ctl
+        .update_with_voluntary(&plant, q, &goal, 0.0, &effort)
+        .unwrap();
+    for g in 0..m {
+        assert!(
+            u_fes[g] >= plain.u[g] - 1e-12,
+            "group {g}: {u_fes:?} vs {:?}",
+            plain.u
+        );
+    }
+    let added: f64 = (0..m).map(|g| u_fes[g] - plain.u[g]).sum();
+    assert!(added > 0.01, "countered with {added}: {u_fes:?}");
+}
+
 #[test]
 fn bad_control_inputs_are_errors() {
     let plant = plant();
@@ -291,7 +343,18 @@ fn quasi_static_reaches_meet_the_acceptance() {
     let plant = plant();
     let id = identified();
     let k = ArmKnowledge::new(id, &plant).unwrap();
-    let (_, results) = crate::common::reaches_to_grid_target(&plant, id, &k, REACH_TARGET_GRID);
+    let (map, results) = crate::common::reaches_to_grid_target(&plant, id, &k, REACH_TARGET_GRID);
+    let [cx, cy, _] = FeasibilitySettings::default().grid.counts;
+    let [i, j, l] = REACH_TARGET_GRID;
+    eprintln!(
+        "map: {} of {} points feasible; the target held to {:.1} mm",
+        map.feasible().count(),
+        map.points.len(),
+        map.points[(l * cy + j) * cx + i]
+            .hold_error_m
+            .unwrap_or(f64::NAN)
+            * 1e3
+    );
     for r in &results {
         eprintln!(
             "start [{:+.3}, {:+.3}, {:+.3}]: final {:5.1} mm, path RMS {:5.1} mm, {}",

@@ -582,12 +582,10 @@ async fn emg_credited_is_emg_applied() {
     );
     assert!(coop_mm <= 15.0, "cooperative {coop_mm:.1} mm");
     assert!(share >= 0.3, "voluntary share {share:.2}");
-    // What the bursts add to the error stays within twice the quiet error. (Bursts ≤ 2×
-    // quiet, the stricter reading, does not hold: with every group contracting at once,
-    // R̂'s per-group errors add up, and the profile's 100 ms drive delay separates the
-    // credit from the effort; `StaticController::update_with_voluntary`.)
+    // Bursts on every channel cost at most twice the quiet error (quiet floored at 1 mm,
+    // so that a lucky quiet run does not make the bar a fraction of a millimetre).
     assert!(
-        bursts_mm - quiet_mm <= 2.0 * quiet_mm.max(1.0),
+        bursts_mm <= 2.0 * quiet_mm.max(1.0),
         "bursts {bursts_mm:.1} mm, quiet {quiet_mm:.1} mm"
     );
     st.close().await;
