@@ -69,7 +69,7 @@ impl IntoResponse for RestError {
         error_response(
             status_of(&e),
             e.code(),
-            e.to_string(),
+            e.public_message(),
             e.field().map(str::to_string),
         )
     }

@@ -37,7 +37,7 @@ pub const MESSAGE_LIMIT_BYTES: usize = 1 << 20;
 
 /// The gRPC status of an error; the message names the field (`` `field`: reason ``).
 pub fn status_of(e: ApiError) -> Status {
-    let msg = e.to_string();
+    let msg = e.public_message();
     match e {
         ApiError::Invalid { .. } => Status::invalid_argument(msg),
         ApiError::NotFound(_) => Status::not_found(msg),

@@ -44,7 +44,7 @@ impl FromRequestParts<AppState> for Auth {
 #[openapi(
     info(title = "fesarm", description = "Per-patient FES sessions: patients, treatment sessions, identification jobs, immutable model versions, reaching runs, EMG → stimulation."),
     paths(
-        create_clinic, list_clinics, create_key, list_keys,
+        create_clinic, list_clinics, create_key, list_keys, revoke_key,
         create_patient, list_patients, get_patient, update_patient, archive_patient,
         open_session, list_sessions, list_versions,
         get_session, close_session, start_identification, get_job, cancel_job,
@@ -96,6 +96,7 @@ pub fn routes() -> Routes {
         "/v1/clinics/{clinic_id}/keys",
         post(create_key).get(list_keys),
     )
+    .route("/v1/keys/{key_id}/revoke", post(revoke_key))
     .route("/v1/patients", post(create_patient).get(list_patients))
     .route(
         "/v1/patients/{patient_id}",
@@ -196,7 +197,17 @@ async fn observe(
     req: axum::extract::Request,
     next: axum::middleware::Next,
 ) -> Response {
-    let method = req.method().to_string();
+    // A fixed set of labels: a made-up method must not grow the metrics' maps.
+    let method = match *req.method() {
+        axum::http::Method::GET => "GET",
+        axum::http::Method::POST => "POST",
+        axum::http::Method::PATCH => "PATCH",
+        axum::http::Method::PUT => "PUT",
+        axum::http::Method::DELETE => "DELETE",
+        axum::http::Method::HEAD => "HEAD",
+        axum::http::Method::OPTIONS => "OPTIONS",
+        _ => "other",
+    };
     let route = req
         .extensions()
         .get::<axum::extract::MatchedPath>()
@@ -204,7 +215,7 @@ async fn observe(
     let t0 = std::time::Instant::now();
     let res = next.run(req).await;
     service.metrics.http_request(
-        &method,
+        method,
         &route,
         res.status().as_u16(),
         t0.elapsed().as_secs_f64(),
@@ -281,6 +292,12 @@ async fn list_keys(
     Query(q): Query<ListQuery>,
 ) -> Paged {
     Ok(paged(&uri, s.list_keys(&c, &id, &q).await?))
+}
+
+#[utoipa::path(post, path = "/v1/keys/{key_id}/revoke", params(("key_id" = String, Path)),
+    responses((status = 200, body = ApiKey), (status = "4XX", body = ErrorBody)), security(("bearer" = [])))]
+async fn revoke_key(State(s): State<AppState>, Auth(c): Auth, Path(id): Path<String>) -> R<ApiKey> {
+    Ok(Json(s.revoke_key(&c, &id).await?))
 }
 
 // ---- patients ----

@@ -193,14 +193,15 @@ fn run_in(args: &LoadtestArgs, dir: &std::path::Path) -> Result<(), CliError> {
             .map_err(|e| CliError::Usage(e.to_string()))?;
         let (key, hash) = crate::service::auth::new_key().map_err(CliError::Usage)?;
         store
-            .insert_key(
-                &crate::service::auth::new_id("key"),
-                &c.id,
-                crate::store::Role::Clinician,
-                &hash,
-                None,
-                "loadtest",
-            )
+            .insert_key(crate::store::NewKey {
+                id: &crate::service::auth::new_id("key"),
+                clinic_id: &c.id,
+                role: crate::store::Role::Clinician,
+                key_sha256: &hash,
+                session_id: None,
+                label: "loadtest",
+                expires_at: None,
+            })
             .await
             .map_err(|e| CliError::Usage(e.to_string()))?;
         store.close().await;

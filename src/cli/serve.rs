@@ -5,10 +5,10 @@ use crate::api::{self, ServeConfig};
 use crate::service::ServiceOptions;
 use crate::service::auth::{self, Role};
 use crate::stim::StimulatorEnvelope;
-use crate::store::Store;
+use crate::store::{NewKey, Store};
 use clap::Subcommand;
 use std::net::SocketAddr;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 #[derive(Debug, clap::Args)]
 pub struct ServeArgs {
@@ -81,6 +81,19 @@ pub enum AdminCommand {
         /// Kubernetes Secret of `deploy/k8s/`).
         #[arg(long, value_name = "VAR")]
         key_from_env: Option<String>,
+        /// The key stops working this many seconds from now (1 s to 10 years); without
+        /// it, it works until it is revoked.
+        #[arg(long)]
+        expires_in_s: Option<u64>,
+    },
+    /// Revoke an API key (of any clinic, a bootstrap key included) from the next request
+    /// on; audited. Run it on each replica's volume.
+    RevokeKey {
+        #[arg(long, env = "FESARM_DB", default_value = "fesarm.db")]
+        db: PathBuf,
+        /// The key's id (`key_…`, as listed by `GET /v1/clinics/{id}/keys`).
+        #[arg(long)]
+        id: String,
     },
 }
 
@@ -160,7 +173,19 @@ pub fn admin(cmd: AdminCommand) -> Result<(), CliError> {
             session,
             label,
             key_from_env: key_var,
+            expires_in_s,
         } => {
+            let expires_at = match expires_in_s {
+                None => None,
+                Some(s @ 1..=315_360_000) => Some(crate::store::rfc3339_after(
+                    std::time::Duration::from_secs(s),
+                )),
+                Some(s) => {
+                    return Err(CliError::Usage(format!(
+                        "--expires-in-s {s}: 1 to 315360000 (10 years)"
+                    )));
+                }
+            };
             let role = Role::parse(&role).ok_or_else(|| {
                 CliError::Usage(format!(
                     "--role `{role}`: operator, admin, clinician or device"
@@ -218,21 +243,22 @@ pub fn admin(cmd: AdminCommand) -> Result<(), CliError> {
                     None => auth::new_key().map_err(CliError::Usage)?,
                 };
                 let k = store
-                    .insert_key(
-                        &auth::new_id("key"),
-                        &c.id,
+                    .insert_key(NewKey {
+                        id: &auth::new_id("key"),
+                        clinic_id: &c.id,
                         role,
-                        &hash,
-                        session.as_deref(),
-                        &label,
-                    )
+                        key_sha256: &hash,
+                        session_id: session.as_deref(),
+                        label: &label,
+                        expires_at: expires_at.as_deref(),
+                    })
                     .await
                     .map_err(|e| match &given {
                         // The only active key with this hash was looked for above: the
                         // stored one (the hash is unique) has been revoked.
                         Some(_) => CliError::Usage(format!(
-                            "--key-from-env: the key cannot be stored (it was revoked; \
-                             put a new one in `{}`): {e}",
+                            "--key-from-env: the key cannot be stored (it was revoked or \
+                             has expired; put a new one in `{}`): {e}",
                             key_var.as_deref().unwrap_or_default()
                         )),
                         None => err(e),
@@ -271,7 +297,49 @@ pub fn admin(cmd: AdminCommand) -> Result<(), CliError> {
                 Ok(())
             })
         }
+        AdminCommand::RevokeKey { db, id } => revoke_key(&db, &id),
     }
+}
+
+fn revoke_key(db: &Path, id: &str) -> Result<(), CliError> {
+    runtime()?.block_on(async move {
+        let store = Store::open(db)
+            .await
+            .map_err(|e| CliError::Usage(format!("opening {}: {e}", db.display())))?;
+        let err = |e: crate::store::StoreError| CliError::Usage(e.to_string());
+        let before = store.key_by_id(id).await.map_err(err)?;
+        let Some(before) = before else {
+            store.close().await;
+            return Err(CliError::Usage(format!("--id `{id}`: no such key")));
+        };
+        let k = store
+            .revoke_key(id)
+            .await
+            .map_err(err)?
+            .ok_or_else(|| CliError::Usage(format!("--id `{id}`: no such key")))?;
+        if before.revoked_at.is_none() {
+            store
+                .audit(
+                    Some(&k.clinic_id),
+                    None,
+                    "key.revoke",
+                    Some(&k.id),
+                    serde_json::json!({"via": "cli", "role": k.role.as_str()}),
+                )
+                .await
+                .map_err(err)?;
+        }
+        store.flush().await;
+        store.close().await;
+        eprintln!(
+            "key {} ({}, clinic {}) revoked at {}",
+            k.id,
+            k.role.as_str(),
+            k.clinic_id,
+            k.revoked_at.as_deref().unwrap_or("?")
+        );
+        Ok(())
+    })
 }
 
 /// GET `/healthz`; exit 0 if it answers 200, 1 otherwise (container HEALTHCHECK).

@@ -2,6 +2,7 @@
 //! clinic's admin its own clinic's keys (issue 20's tenancy).
 
 use super::*;
+use crate::store::{KeyRow, NewKey, rfc3339_after};
 
 impl Service {
     pub async fn create_clinic(
@@ -91,6 +92,18 @@ impl Service {
         if req.label.len() > 200 {
             return Err(ApiError::invalid("label", "at most 200 characters"));
         }
+        let expires_at = match req.expires_in_s {
+            None => None,
+            Some(s @ 1..=MAX_KEY_LIFETIME_S) => {
+                Some(rfc3339_after(std::time::Duration::from_secs(s)))
+            }
+            Some(s) => {
+                return Err(ApiError::invalid(
+                    "expires_in_s",
+                    format!("{s}: must be 1 to {MAX_KEY_LIFETIME_S} s (10 years)"),
+                ));
+            }
+        };
         match (req.role, &req.session_id) {
             (Role::Device, None) => {
                 return Err(ApiError::invalid(
@@ -99,12 +112,18 @@ impl Service {
                 ));
             }
             (Role::Device, Some(s)) => {
-                self.store.session(clinic_id, s).await?.ok_or_else(|| {
+                let session = self.store.session(clinic_id, s).await?.ok_or_else(|| {
                     ApiError::invalid(
                         "session_id",
                         format!("no session `{s}` in clinic `{clinic_id}`"),
                     )
                 })?;
+                if !session.status.is_open() {
+                    return Err(ApiError::invalid(
+                        "session_id",
+                        format!("session `{s}` is closed"),
+                    ));
+                }
             }
             (_, Some(_)) => {
                 return Err(ApiError::invalid(
@@ -117,31 +136,66 @@ impl Service {
         let (key, hash) = auth::new_key().map_err(ApiError::Internal)?;
         let row = self
             .store
-            .insert_key(
-                &auth::new_id("key"),
+            .insert_key(NewKey {
+                id: &auth::new_id("key"),
                 clinic_id,
-                req.role,
-                &hash,
-                req.session_id.as_deref(),
-                &req.label,
-            )
+                role: req.role,
+                key_sha256: &hash,
+                session_id: req.session_id.as_deref(),
+                label: &req.label,
+                expires_at: expires_at.as_deref(),
+            })
             .await?;
         self.audit(
             caller,
             "key.create",
             &row.id,
-            serde_json::json!({"clinic_id": clinic_id, "role": row.role}),
+            serde_json::json!({
+                "clinic_id": clinic_id,
+                "role": row.role,
+                "session_id": row.session_id,
+                "expires_at": row.expires_at,
+            }),
         )
         .await;
         Ok(ApiKey {
-            id: row.id,
-            clinic_id: row.clinic_id,
-            role: req.role,
-            session_id: row.session_id,
-            label: row.label,
-            created_at: row.created_at,
             key: Some(key),
+            ..api_key(row)
         })
+    }
+
+    /// Revoke a key (an admin of its clinic, or the operator): it fails from the next
+    /// request on, on REST and gRPC alike. Revoking a revoked key changes nothing.
+    pub async fn revoke_key(&self, caller: &Caller, key_id: &str) -> Result<ApiKey, ApiError> {
+        if !matches!(caller.role, Role::Operator | Role::Admin) {
+            return Err(ApiError::Forbidden("this needs an admin key".into()));
+        }
+        let row = self
+            .store
+            .key_by_id(key_id)
+            .await?
+            .ok_or_else(|| not_found("key", key_id))?;
+        // Another clinic's key is not found, as every other resource of it.
+        Self::require_key_manager(caller, &row.clinic_id).map_err(|e| match e {
+            ApiError::NotFound(_) => not_found("key", key_id),
+            e => e,
+        })?;
+        let was_revoked = row.revoked_at.is_some();
+        let row = self
+            .store
+            .revoke_key(key_id)
+            .await?
+            .ok_or_else(|| not_found("key", key_id))?;
+        if !was_revoked {
+            self.audit(
+                caller,
+                "key.revoke",
+                &row.id,
+                serde_json::json!({"clinic_id": row.clinic_id, "role": row.role}),
+            )
+            .await;
+        }
+        Ok(api_key(row))
     }
 
     pub async fn list_keys(
@@ -165,14 +219,24 @@ impl Service {
             .store
             .keys(clinic_id, page.after.as_deref(), size + 1)
             .await?;
-        Ok(Page::of(rows, size, |k| k.id.clone()).map(|k| ApiKey {
-            role: k.role,
-            id: k.id,
-            clinic_id: k.clinic_id,
-            session_id: k.session_id,
-            label: k.label,
-            created_at: k.created_at,
-            key: None,
-        }))
+        Ok(Page::of(rows, size, |k| k.id.clone()).map(api_key))
+    }
+}
+
+/// The longest lifetime a key may be given (10 years of 365 days).
+const MAX_KEY_LIFETIME_S: u64 = 10 * 365 * 86_400;
+
+/// A stored key as the API shows it: never the key itself.
+fn api_key(k: KeyRow) -> ApiKey {
+    ApiKey {
+        role: k.role,
+        id: k.id,
+        clinic_id: k.clinic_id,
+        session_id: k.session_id,
+        label: k.label,
+        created_at: k.created_at,
+        expires_at: k.expires_at,
+        revoked_at: k.revoked_at,
+        key: None,
     }
 }

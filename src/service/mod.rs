@@ -95,6 +95,23 @@ impl ApiError {
             _ => None,
         }
     }
+
+    /// The message a client is shown. An internal error's own text (a store error may
+    /// quote SQL or a constraint) stays in the log, under a correlation id that the
+    /// client gets instead.
+    pub fn public_message(&self) -> String {
+        match self {
+            ApiError::Internal(detail) => {
+                let id: String = auth::random_bytes::<6>()
+                    .iter()
+                    .map(|b| format!("{b:02x}"))
+                    .collect();
+                tracing::error!(correlation_id = %id, error = %detail, "internal error");
+                format!("internal error (correlation id {id}); the server's log has the cause")
+            }
+            e => e.to_string(),
+        }
+    }
 }
 
 impl From<StoreError> for ApiError {

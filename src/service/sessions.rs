@@ -445,8 +445,15 @@ impl Service {
         self.store
             .set_session_status(id, SessionStatus::Closed, None)
             .await?;
-        self.audit(caller, "session.close", id, serde_json::json!({}))
-            .await;
+        // A closed session's device keys stream for nothing: they stop working with it.
+        let device_keys_revoked = self.store.revoke_session_keys(id).await?;
+        self.audit(
+            caller,
+            "session.close",
+            id,
+            serde_json::json!({ "device_keys_revoked": device_keys_revoked }),
+        )
+        .await;
         self.get_session(caller, id).await
     }
 

@@ -33,6 +33,10 @@ pub struct CreateKey {
     pub session_id: Option<String>,
     #[serde(default)]
     pub label: String,
+    /// The key stops working this many seconds after its creation (1 s to 10 years);
+    /// absent: until it is revoked.
+    #[serde(default)]
+    pub expires_in_s: Option<u64>,
 }
 
 #[derive(Debug, Serialize, ToSchema)]
@@ -43,6 +47,10 @@ pub struct ApiKey {
     pub session_id: Option<String>,
     pub label: String,
     pub created_at: String,
+    /// RFC 3339 UTC; null: no expiry.
+    pub expires_at: Option<String>,
+    /// RFC 3339 UTC; null: in force (a device key is revoked when its session closes).
+    pub revoked_at: Option<String>,
     /// The key itself: only in the response that creates it.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub key: Option<String>,

@@ -27,7 +27,7 @@ pub use records::*;
 pub use states::{
     JobProtocol, JobStatus, ReachPhase, ReachStatus, Role, SessionStatus, VersionProtocol,
 };
-pub use time::now_rfc3339;
+pub use time::{now_rfc3339, rfc3339_after};
 
 /// The migrations of `migrations/`, compiled in.
 pub static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
@@ -51,6 +51,9 @@ const BUSY_TIMEOUT: Duration = Duration::from_secs(5);
 pub struct Store {
     pub(crate) write: SqlitePool,
     pub(crate) read: SqlitePool,
+    /// Key lookups only: a telemetry read of 100,000 rows on `read` cannot hold up the
+    /// authentication of every other request.
+    pub(crate) auth: SqlitePool,
     log_tx: tokio::sync::mpsc::Sender<LogRecord>,
     /// Wakes the batch writer before its gathering window ends (a flush).
     flush_now: std::sync::Arc<tokio::sync::Notify>,
@@ -93,6 +96,11 @@ impl Store {
             .acquire_timeout(Duration::from_secs(30))
             .connect_with(options(path)?.read_only(true))
             .await?;
+        let auth = SqlitePoolOptions::new()
+            .max_connections(1)
+            .acquire_timeout(Duration::from_secs(5))
+            .connect_with(options(path)?.read_only(true))
+            .await?;
         let (log_tx, log_rx) = tokio::sync::mpsc::channel(LOG_QUEUE);
         let dropped = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
         let failed = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
@@ -100,6 +108,7 @@ impl Store {
         let store = Store {
             write,
             read,
+            auth,
             log_tx,
             flush_now: flush_now.clone(),
             dropped,
@@ -176,6 +185,7 @@ impl Store {
             .execute(&self.write)
             .await;
         self.read.close().await;
+        self.auth.close().await;
         self.write.close().await;
     }
 }

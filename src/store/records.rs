@@ -23,6 +23,21 @@ pub struct KeyRow {
     pub label: String,
     pub created_at: String,
     pub revoked_at: Option<String>,
+    pub expires_at: Option<String>,
+}
+
+/// A key to store: only its SHA-256 ([`crate::service::auth::key_hash`]).
+#[derive(Debug, Clone, Copy)]
+pub struct NewKey<'a> {
+    pub id: &'a str,
+    pub clinic_id: &'a str,
+    pub role: Role,
+    pub key_sha256: &'a str,
+    /// A device key's session.
+    pub session_id: Option<&'a str>,
+    pub label: &'a str,
+    /// RFC 3339 UTC ([`super::rfc3339_after`]); `None`: no expiry.
+    pub expires_at: Option<&'a str>,
 }
 
 #[derive(Debug, Clone, FromRow)]
@@ -236,54 +251,53 @@ impl Store {
         .await?)
     }
 
-    pub async fn insert_key(
-        &self,
-        id: &str,
-        clinic_id: &str,
-        role: Role,
-        key_sha256: &str,
-        session_id: Option<&str>,
-        label: &str,
-    ) -> R<KeyRow> {
+    pub async fn insert_key(&self, k: NewKey<'_>) -> R<KeyRow> {
         let created_at = now_rfc3339();
         sqlx::query(
-            "INSERT INTO api_keys (id, clinic_id, role, key_sha256, session_id, label, created_at) \
-             VALUES (?,?,?,?,?,?,?)",
+            "INSERT INTO api_keys \
+             (id, clinic_id, role, key_sha256, session_id, label, created_at, expires_at) \
+             VALUES (?,?,?,?,?,?,?,?)",
         )
-        .bind(id)
-        .bind(clinic_id)
-        .bind(role)
-        .bind(key_sha256)
-        .bind(session_id)
-        .bind(label)
+        .bind(k.id)
+        .bind(k.clinic_id)
+        .bind(k.role)
+        .bind(k.key_sha256)
+        .bind(k.session_id)
+        .bind(k.label)
         .bind(&created_at)
+        .bind(k.expires_at)
         .execute(&self.write)
         .await?;
         Ok(KeyRow {
-            id: id.into(),
-            clinic_id: clinic_id.into(),
-            role,
-            session_id: session_id.map(str::to_string),
-            label: label.into(),
+            id: k.id.into(),
+            clinic_id: k.clinic_id.into(),
+            role: k.role,
+            session_id: k.session_id.map(str::to_string),
+            label: k.label.into(),
             created_at,
             revoked_at: None,
+            expires_at: k.expires_at.map(str::to_string),
         })
     }
 
+    /// The key with this hash if it is in force: not revoked, not expired. Read on every
+    /// request (no cache), so a revocation holds from the next request on.
     pub async fn key_by_hash(&self, key_sha256: &str) -> R<Option<KeyRow>> {
         Ok(sqlx::query_as(
-            "SELECT id, clinic_id, role, session_id, label, created_at, revoked_at \
-             FROM api_keys WHERE key_sha256 = ? AND revoked_at IS NULL",
+            "SELECT id, clinic_id, role, session_id, label, created_at, revoked_at, expires_at \
+             FROM api_keys WHERE key_sha256 = ?1 AND revoked_at IS NULL \
+             AND (expires_at IS NULL OR expires_at > ?2)",
         )
         .bind(key_sha256)
-        .fetch_optional(&self.read)
+        .bind(now_rfc3339())
+        .fetch_optional(&self.auth)
         .await?)
     }
 
     /// The clinic's keys after the key `after`, at most `limit`.
     pub async fn keys(&self, clinic_id: &str, after: Option<&str>, limit: i64) -> R<Vec<KeyRow>> {
         Ok(sqlx::query_as(
-            "SELECT id, clinic_id, role, session_id, label, created_at, revoked_at \
+            "SELECT id, clinic_id, role, session_id, label, created_at, revoked_at, expires_at \
              FROM api_keys WHERE clinic_id = ?1 AND (?2 IS NULL OR (created_at, id) > \
              (SELECT created_at, id FROM api_keys WHERE id = ?2 AND clinic_id = ?1)) \
              ORDER BY created_at, id LIMIT ?3",
@@ -297,13 +311,48 @@ impl Store {
 
     pub async fn key(&self, clinic_id: &str, id: &str) -> R<Option<KeyRow>> {
         Ok(sqlx::query_as(
-            "SELECT id, clinic_id, role, session_id, label, created_at, revoked_at \
+            "SELECT id, clinic_id, role, session_id, label, created_at, revoked_at, expires_at \
              FROM api_keys WHERE clinic_id = ? AND id = ?",
         )
         .bind(clinic_id)
         .bind(id)
         .fetch_optional(&self.read)
         .await?)
+    }
+
+    /// Any clinic's key by id (for the operator, and to find a key's clinic).
+    pub async fn key_by_id(&self, id: &str) -> R<Option<KeyRow>> {
+        Ok(sqlx::query_as(
+            "SELECT id, clinic_id, role, session_id, label, created_at, revoked_at, expires_at \
+             FROM api_keys WHERE id = ?",
+        )
+        .bind(id)
+        .fetch_optional(&self.read)
+        .await?)
+    }
+
+    /// Revoke key `id` now; a key revoked already keeps its first time. The key as it is
+    /// after, `None` if there is none.
+    pub async fn revoke_key(&self, id: &str) -> R<Option<KeyRow>> {
+        sqlx::query("UPDATE api_keys SET revoked_at = ?1 WHERE id = ?2 AND revoked_at IS NULL")
+            .bind(now_rfc3339())
+            .bind(id)
+            .execute(&self.write)
+            .await?;
+        self.key_by_id(id).await
+    }
+
+    /// Revoke every device key of session `session_id` still in force (its close); how
+    /// many.
+    pub async fn revoke_session_keys(&self, session_id: &str) -> R<u64> {
+        Ok(sqlx::query(
+            "UPDATE api_keys SET revoked_at = ?1 WHERE session_id = ?2 AND revoked_at IS NULL",
+        )
+        .bind(now_rfc3339())
+        .bind(session_id)
+        .execute(&self.write)
+        .await?
+        .rows_affected())
     }
 
     // ---- patients ----

@@ -11,6 +11,15 @@ pub fn now_rfc3339() -> String {
     format_unix_ms(d.as_millis() as i64)
 }
 
+/// The time `after` from now, as [`now_rfc3339`] writes it (a key's expiry).
+pub fn rfc3339_after(after: std::time::Duration) -> String {
+    let d = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .unwrap_or_default()
+        .saturating_add(after);
+    format_unix_ms(i64::try_from(d.as_millis()).unwrap_or(i64::MAX))
+}
+
 /// Milliseconds since the Unix epoch as RFC 3339 UTC.
 pub fn format_unix_ms(ms: i64) -> String {
     let secs = ms.div_euclid(1000);

@@ -2,7 +2,7 @@
 //! every bad input giving a clear error that names the field (exit code 2, no panic).
 
 use crate::common::*;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Output};
 
 fn fesarm(args: &[&str]) -> Output {
@@ -12,11 +12,9 @@ fn fesarm(args: &[&str]) -> Output {
         .expect("run fesarm")
 }
 
-fn scratch_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("fesarm-cli-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+/// A fresh directory, removed when the test ends (pass or fail).
+fn scratch_dir(name: &str) -> crate::service_common::TempDir {
+    crate::service_common::TempDir::new(&format!("cli-{name}"))
 }
 
 /// The command succeeded; its stderr otherwise.
@@ -463,7 +461,7 @@ fn bad_identify_settings_and_ident_files_are_named_and_write_nothing() {
     let o = fesarm(&["identify", "--out", d.to_str().unwrap()]);
     assert_clean_error(&o, &["is a directory"]);
     assert_eq!(
-        std::fs::read_dir(&d).unwrap().count(),
+        std::fs::read_dir(&*d).unwrap().count(),
         cases.len(),
         "only the settings files may be here: no output, no temporary file"
     );

@@ -2,16 +2,13 @@
 //! patient): the JSON it writes, the plots, and the comparison with the baselines.
 
 use serde_json::Value;
-use std::path::PathBuf;
 use std::process::Command;
 
 const BIN: &str = env!("CARGO_BIN_EXE_fesarm");
 
-fn temp_dir(tag: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("fesarm-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+/// A fresh directory, removed when the test ends (a demo's output is 65 MB).
+fn temp_dir(tag: &str) -> crate::service_common::TempDir {
+    crate::service_common::TempDir::new(tag)
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -138,7 +135,6 @@ fn demo_meets_the_acceptance_and_writes_its_plots() {
             "{name}"
         );
     }
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// Every command the demo logged (`commands.csv`) is within the patient's limits and
@@ -244,7 +240,6 @@ fn demo_meets_its_bar_on_other_seeds() {
         let sessions = v["sessions"].as_array().unwrap();
         assert_meets_the_bar(sessions, &format!("seed {seed}"));
         check_logged_commands(&v, &dir);
-        let _ = std::fs::remove_dir_all(&dir);
     }
 }
 
@@ -264,7 +259,7 @@ fn demo_refuses_a_bad_profile() {
         .args(["demo", "--profile"])
         .arg(&profile)
         .arg("--out")
-        .arg(&dir)
+        .arg(&*dir)
         .output()
         .unwrap();
     assert!(!out.status.success());
@@ -278,5 +273,4 @@ fn demo_refuses_a_bad_profile() {
         .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("profile.json"));
-    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -20,6 +20,7 @@ mod identify;
 mod lifecycle;
 mod one_loop;
 mod reident;
+mod security;
 mod service_flow;
 mod service_process;
 mod store_states;

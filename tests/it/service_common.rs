@@ -25,10 +25,36 @@ impl TempDir {
     }
 }
 
+impl std::ops::Deref for TempDir {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
 impl Drop for TempDir {
     fn drop(&mut self) {
         let _ = std::fs::remove_dir_all(&self.0);
     }
+}
+
+/// The real binary with `args`, run to its end.
+pub fn run_bin<I, S>(args: I) -> std::process::Output
+where
+    I: IntoIterator<Item = S>,
+    S: AsRef<std::ffi::OsStr>,
+{
+    std::process::Command::new(BIN).args(args).output().unwrap()
+}
+
+/// A refusal of bad input: `status`, naming `field`.
+pub fn assert_refused(res: &(u16, Value), status: u16, field: &str) {
+    let (s, v) = res;
+    assert_eq!(
+        (*s, v["error"]["field"].as_str()),
+        (status, Some(field)),
+        "{v}"
+    );
 }
 
 /// `fesarm admin create-key` through the real binary; the printed key.

@@ -1,0 +1,262 @@
+//! Issue 21 acceptance, key lifecycle, on a real server on loopback (REST through reqwest,
+//! gRPC through the generated client, the CLI through the real binary, a real SQLite
+//! file): a revoked key, an expired key and a closed session's device key get 401 from
+//! their next request on, over REST and gRPC; revocation is audited once.
+
+use crate::service_common::*;
+use fesarm::api::grpc::pb;
+use serde_json::{Value, json};
+use std::time::Duration;
+
+fn text(v: &Value, field: &str) -> String {
+    v[field]
+        .as_str()
+        .unwrap_or_else(|| panic!("no `{field}` in {v}"))
+        .to_string()
+}
+
+/// A gRPC call that any authenticated key may make: a session that does not exist is
+/// NOT_FOUND once the key is accepted, UNAUTHENTICATED when it is not.
+async fn grpc_code(grpc_addr: &str, key: &str) -> tonic::Code {
+    let mut client = grpc_client(grpc_addr, key).await;
+    match client
+        .get_session(pb::GetSessionRequest {
+            session_id: "ses_none".into(),
+        })
+        .await
+    {
+        Ok(_) => tonic::Code::Ok,
+        Err(e) => e.code(),
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn revoked_expired_and_closed_session_keys_get_401_from_the_next_request() {
+    let dir = TempDir::new("keys");
+    let db = dir.0.join("fesarm.db");
+    let admin_key = create_key(&db, "Clinic A", "admin", None);
+    let admin_b_key = create_key(&db, "Clinic B", "admin", None);
+    let operator_key = create_key(&db, "Platform", "operator", None);
+    let server = start_in_process(&dir, fesarm::service::ServiceOptions::default()).await;
+    let base = format!("http://{}", server.http_addr);
+    let grpc = server.grpc_addr.to_string();
+    let admin = Rest::new(&base, &admin_key);
+    let admin_b = admin.with_key(&admin_b_key);
+    let operator = admin.with_key(&operator_key);
+    let clinic_a = text(&admin.get("/v1/clinics").await.1[0], "id");
+    let keys_a = format!("/v1/clinics/{clinic_a}/keys");
+
+    // A clinician key works over REST and gRPC.
+    let made = admin.ok(&keys_a, json!({"role": "clinician"})).await;
+    assert!(
+        made["revoked_at"].is_null() && made["expires_at"].is_null(),
+        "{made}"
+    );
+    let (key_id, key) = (text(&made, "id"), text(&made, "key"));
+    let clinician = admin.with_key(&key);
+    assert_eq!(clinician.get("/v1/patients").await.0, 200);
+    assert_eq!(grpc_code(&grpc, &key).await, tonic::Code::NotFound);
+
+    // Another clinic's admin cannot revoke it (not found), and it still works.
+    let revoke = format!("/v1/keys/{key_id}/revoke");
+    let (s, v) = admin_b.post(&revoke, json!({})).await;
+    assert_eq!(s, 404, "{v}");
+    let (s, v) = clinician.post(&revoke, json!({})).await;
+    assert_eq!(s, 403, "a clinician revokes no key: {v}");
+    assert_eq!(clinician.get("/v1/patients").await.0, 200);
+
+    // Its admin revokes it: the next request fails, on REST and on gRPC.
+    let revoked = admin.ok(&revoke, json!({})).await;
+    let revoked_at = text(&revoked, "revoked_at");
+    assert!(
+        revoked.get("key").is_none(),
+        "the key itself is never shown again"
+    );
+    let (s, v) = clinician.get("/v1/patients").await;
+    assert_eq!(s, 401, "{v}");
+    assert_eq!(grpc_code(&grpc, &key).await, tonic::Code::Unauthenticated);
+    // Revoking again changes nothing; the list shows the time; one audit entry.
+    assert_eq!(
+        text(&admin.ok(&revoke, json!({})).await, "revoked_at"),
+        revoked_at
+    );
+    let listed = admin.get(&keys_a).await.1;
+    let row = listed
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|k| k["id"] == key_id.as_str())
+        .unwrap();
+    assert_eq!(text(row, "revoked_at"), revoked_at);
+    let (s, v) = admin.post("/v1/keys/key_none/revoke", json!({})).await;
+    assert_eq!(s, 404, "{v}");
+
+    // An expiring key: bad lifetimes name the field; a 1 s key works, then fails.
+    for bad in [json!(0), json!(400_000_000u64), json!(-1), json!("1")] {
+        let res = admin
+            .post(&keys_a, json!({"role": "clinician", "expires_in_s": bad}))
+            .await;
+        assert_refused(&res, 400, "expires_in_s");
+    }
+    let short = admin
+        .ok(&keys_a, json!({"role": "clinician", "expires_in_s": 1}))
+        .await;
+    assert!(short["expires_at"].is_string(), "{short}");
+    let short_key = text(&short, "key");
+    assert_eq!(admin.with_key(&short_key).get("/v1/patients").await.0, 200);
+    tokio::time::sleep(Duration::from_millis(1300)).await;
+    assert_eq!(admin.with_key(&short_key).get("/v1/patients").await.0, 401);
+    assert_eq!(
+        grpc_code(&grpc, &short_key).await,
+        tonic::Code::Unauthenticated
+    );
+
+    // A device key stops working when its session closes, and a closed session gets no
+    // new device key.
+    let pid = text(&admin.ok("/v1/patients", json!({"name": "p"})).await, "id");
+    let session = admin
+        .ok(
+            &format!("/v1/patients/{pid}/sessions"),
+            json!({"identification": small_ident()}),
+        )
+        .await;
+    let sid = text(&session, "id");
+    let device_key = text(
+        &admin
+            .ok(&keys_a, json!({"role": "device", "session_id": sid}))
+            .await,
+        "key",
+    );
+    let device = admin.with_key(&device_key);
+    assert_eq!(device.get(&format!("/v1/sessions/{sid}")).await.0, 200);
+    admin
+        .ok(&format!("/v1/sessions/{sid}/close"), json!({}))
+        .await;
+    let (s, v) = device.get(&format!("/v1/sessions/{sid}")).await;
+    assert_eq!(s, 401, "{v}");
+    assert_eq!(
+        grpc_code(&grpc, &device_key).await,
+        tonic::Code::Unauthenticated
+    );
+    let res = admin
+        .post(&keys_a, json!({"role": "device", "session_id": sid}))
+        .await;
+    assert_refused(&res, 400, "session_id");
+
+    // The operator revokes any clinic's key; `fesarm admin revoke-key` revokes a
+    // bootstrap key while the server runs.
+    let other = admin.ok(&keys_a, json!({"role": "clinician"})).await;
+    operator
+        .ok(
+            &format!("/v1/keys/{}/revoke", text(&other, "id")),
+            json!({}),
+        )
+        .await;
+    assert_eq!(
+        admin
+            .with_key(&text(&other, "key"))
+            .get("/v1/patients")
+            .await
+            .0,
+        401
+    );
+    let clinic_b = text(&admin_b.get("/v1/clinics").await.1[0], "id");
+    let b_keys = admin_b.get(&format!("/v1/clinics/{clinic_b}/keys")).await.1;
+    let bootstrap_id = text(&b_keys[0], "id");
+    let db_arg = db.to_str().unwrap();
+    let out = run_bin(["admin", "revoke-key", "--db", db_arg, "--id", &bootstrap_id]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(admin_b.get("/v1/clinics").await.0, 401);
+    let out = run_bin(["admin", "revoke-key", "--db", db_arg, "--id", "key_none"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no such key"));
+
+    // Each revocation is audited once, under the clinic of whoever revoked: the admin's
+    // in clinic A, the operator's in the platform's clinic, the CLI's (no key) in B.
+    let store = fesarm::store::Store::open(&db).await.unwrap();
+    let revocations = |audit: &[fesarm::store::AuditRow]| -> Vec<(Option<String>, Option<String>)> {
+        audit
+            .iter()
+            .filter(|a| a.action == "key.revoke")
+            .map(|a| (a.target_id.clone(), a.key_id.clone()))
+            .collect()
+    };
+    let audit = store.audit_log(&clinic_a, 100).await.unwrap();
+    let admin_id = text(&admin.get(&keys_a).await.1[0], "id");
+    assert_eq!(
+        revocations(&audit),
+        [(Some(key_id.clone()), Some(admin_id))]
+    );
+    let platform = store.clinic_by_name("Platform").await.unwrap().unwrap();
+    let by_operator = revocations(&store.audit_log(&platform.id, 100).await.unwrap());
+    assert_eq!(by_operator.len(), 1);
+    assert_eq!(
+        by_operator[0].0.as_deref(),
+        Some(text(&other, "id").as_str())
+    );
+    let by_cli = revocations(&store.audit_log(&clinic_b, 100).await.unwrap());
+    assert_eq!(by_cli, [(Some(bootstrap_id.clone()), None)]);
+    let closes: Vec<_> = audit
+        .iter()
+        .filter(|a| a.action == "session.close")
+        .collect();
+    assert!(
+        closes[0].detail_json.contains("\"device_keys_revoked\":1"),
+        "{closes:?}"
+    );
+    store.close().await;
+    server.shutdown().await;
+}
+
+/// Issue 21, no leaks: an internal error (here a store that refuses every new patient
+/// with the text of a constraint) answers 500 with a correlation id and no SQL; a
+/// made-up HTTP method is counted as `other`, so it cannot grow the metrics.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_internal_error_shows_a_correlation_id_and_no_sql() {
+    let dir = TempDir::new("leak");
+    let db = dir.0.join("fesarm.db");
+    let admin_key = create_key(&db, "Clinic A", "admin", None);
+    let server = start_in_process(&dir, fesarm::service::ServiceOptions::default()).await;
+    let base = format!("http://{}", server.http_addr);
+    let admin = Rest::new(&base, &admin_key);
+    let options = sqlx::sqlite::SqliteConnectOptions::new().filename(&db);
+    let pool = sqlx::SqlitePool::connect_with(options).await.unwrap();
+    sqlx::query(
+        "CREATE TRIGGER refuse_patients BEFORE INSERT ON patients BEGIN \
+         SELECT RAISE(ABORT, 'UNIQUE constraint failed: patients.name'); END",
+    )
+    .execute(&pool)
+    .await
+    .unwrap();
+    let (s, v) = admin.post("/v1/patients", json!({"name": "p"})).await;
+    assert_eq!(
+        (s, v["error"]["code"].as_str()),
+        (500, Some("internal")),
+        "{v}"
+    );
+    let body = v.to_string();
+    assert!(body.contains("correlation id"), "{body}");
+    for leak in ["UNIQUE", "constraint", "patients.name", "SQL"] {
+        assert!(!body.contains(leak), "`{leak}` in {body}");
+    }
+    // Nothing half-done: the clinic still has no patient.
+    assert_eq!(admin.get("/v1/patients").await.1, json!([]));
+    pool.close().await;
+
+    let odd = reqwest::Method::from_bytes(b"FROBNICATE").unwrap();
+    let (s, _) = admin.send(odd, "/v1/patients", None).await;
+    assert!(s == 405 || s == 404, "{s}");
+    let metrics = reqwest::get(format!("{base}/metrics"))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(!metrics.contains("FROBNICATE"), "the method is a label");
+    assert!(metrics.contains("method=\"other\""), "{metrics}");
+    server.shutdown().await;
+}
