@@ -38,6 +38,15 @@ pub struct Running {
     stop: tokio::sync::watch::Sender<bool>,
 }
 
+/// gRPC keepalive (issue 21): the server pings every connection each 2 s and closes one
+/// whose answer is 3 s late, so a device that vanished without a FIN (power, radio)
+/// frees its session's stream within about 5 s for a replacement
+/// (`security::a_vanished_grpc_client_frees_its_session_for_a_new_stream`).
+const GRPC_KEEPALIVE_INTERVAL: std::time::Duration = std::time::Duration::from_secs(2);
+const GRPC_KEEPALIVE_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(3);
+/// HTTP/2 streams at once on one connection: a device needs one, a dashboard a few.
+const GRPC_MAX_CONCURRENT_STREAMS: u32 = 32;
+
 /// Open the store, start the service and bind both servers.
 pub async fn start(cfg: ServeConfig) -> Result<Running, String> {
     let store = Store::open(&cfg.db)
@@ -95,6 +104,9 @@ pub async fn start(cfg: ServeConfig) -> Result<Running, String> {
     let grpc_task = tokio::spawn(async move {
         let r = tonic::transport::Server::builder()
             .tcp_nodelay(true)
+            .http2_keepalive_interval(Some(GRPC_KEEPALIVE_INTERVAL))
+            .http2_keepalive_timeout(Some(GRPC_KEEPALIVE_TIMEOUT))
+            .max_concurrent_streams(GRPC_MAX_CONCURRENT_STREAMS)
             .add_service(health_service)
             .add_service(reflection_v1)
             .add_service(reflection_v1alpha)

@@ -260,3 +260,127 @@ async fn an_internal_error_shows_a_correlation_id_and_no_sql() {
     assert!(metrics.contains("method=\"other\""), "{metrics}");
     server.shutdown().await;
 }
+
+/// A TCP relay to `target` that can freeze: from then on it forwards nothing either way
+/// and closes nothing, as a device that lost power or radio (no FIN, no RST).
+async fn freezable_relay(
+    target: std::net::SocketAddr,
+) -> (
+    std::net::SocketAddr,
+    std::sync::Arc<std::sync::atomic::AtomicBool>,
+) {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let frozen = std::sync::Arc::new(AtomicBool::new(false));
+    let flag = frozen.clone();
+    tokio::spawn(async move {
+        while let Ok((client, _)) = listener.accept().await {
+            let server = tokio::net::TcpStream::connect(target).await.unwrap();
+            let (cr, cw) = client.into_split();
+            let (sr, sw) = server.into_split();
+            for (mut from, mut to) in [(cr, sw), (sr, cw)] {
+                let frozen = flag.clone();
+                tokio::spawn(async move {
+                    let mut buf = vec![0u8; 16 * 1024];
+                    loop {
+                        let n = match from.read(&mut buf).await {
+                            Ok(0) | Err(_) => break,
+                            Ok(n) => n,
+                        };
+                        if frozen.load(Ordering::SeqCst) {
+                            // Hold both halves open for ever: nothing through, no close.
+                            std::future::pending::<()>().await;
+                            drop((from, to));
+                            break;
+                        }
+                        if to.write_all(&buf[..n]).await.is_err() {
+                            break;
+                        }
+                    }
+                });
+            }
+        }
+    });
+    (addr, frozen)
+}
+
+/// Issue 21, timeouts: a device that vanishes mid-stream without closing its connection
+/// frees its session within the gRPC keepalive (2 s + 3 s), and a replacement streams.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_vanished_grpc_client_frees_its_session_for_a_new_stream() {
+    let dir = TempDir::new("vanish");
+    let db = dir.0.join("fesarm.db");
+    let admin_key = create_key(&db, "Clinic A", "admin", None);
+    let server = start_in_process(&dir, fesarm::service::ServiceOptions::default()).await;
+    let admin = Rest::new(&format!("http://{}", server.http_addr), &admin_key);
+    let clinic = text(&admin.get("/v1/clinics").await.1[0], "id");
+    let pid = text(&admin.ok("/v1/patients", json!({"name": "p"})).await, "id");
+    let sid = open_identified_session(&admin, &pid).await;
+    let key = text(
+        &admin
+            .ok(
+                &format!("/v1/clinics/{clinic}/keys"),
+                json!({"role": "device", "session_id": sid}),
+            )
+            .await,
+        "key",
+    );
+    let (relay, frozen) = freezable_relay(server.grpc_addr).await;
+    let mut src = EmgSource::new(8, 3);
+
+    // The first device streams through the relay, then vanishes.
+    let mut first = grpc_client(&relay.to_string(), &key).await;
+    let (tx, rx) = tokio::sync::mpsc::channel::<pb::EmgFrame>(16);
+    let mut updates = first
+        .stream_emg(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    for _ in 0..10 {
+        tx.send(src.frame(&sid, 40, 0.05)).await.unwrap();
+    }
+    let u = updates.message().await.unwrap().unwrap();
+    assert_eq!(u.reason, pb::UpdateReason::Control as i32, "{u:?}");
+    frozen.store(true, std::sync::atomic::Ordering::SeqCst);
+    let vanished = std::time::Instant::now();
+
+    // A replacement connects directly: refused while the old stream holds the session,
+    // then accepted once the keepalive has closed the dead connection.
+    let mut refused = 0;
+    let freed_after = loop {
+        assert!(
+            vanished.elapsed() < Duration::from_secs(20),
+            "the session is still held after {:?}",
+            vanished.elapsed()
+        );
+        let mut second = grpc_client(&server.grpc_addr.to_string(), &key).await;
+        let (tx2, rx2) = tokio::sync::mpsc::channel::<pb::EmgFrame>(16);
+        let mut updates2 = second
+            .stream_emg(tokio_stream::wrappers::ReceiverStream::new(rx2))
+            .await
+            .unwrap()
+            .into_inner();
+        for _ in 0..2 {
+            tx2.send(src.frame(&sid, 40, 0.05)).await.unwrap();
+        }
+        match updates2.message().await {
+            Ok(Some(u)) if u.reason == pb::UpdateReason::Control as i32 => {
+                break vanished.elapsed();
+            }
+            Err(e) if e.code() == tonic::Code::Aborted => {
+                refused += 1;
+                tokio::time::sleep(Duration::from_millis(250)).await;
+            }
+            other => panic!("unexpected answer to the replacement: {other:?}"),
+        }
+    };
+    eprintln!(
+        "a vanished device's session freed after {freed_after:?} ({refused} refusals before)"
+    );
+    assert!(refused > 0, "the old stream held the session at first");
+    assert!(freed_after <= Duration::from_secs(8), "{freed_after:?}");
+    drop((tx, updates));
+    server.shutdown().await;
+}
