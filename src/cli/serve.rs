@@ -175,17 +175,8 @@ pub fn admin(cmd: AdminCommand) -> Result<(), CliError> {
             key_from_env: key_var,
             expires_in_s,
         } => {
-            let expires_at = match expires_in_s {
-                None => None,
-                Some(s @ 1..=315_360_000) => Some(crate::store::rfc3339_after(
-                    std::time::Duration::from_secs(s),
-                )),
-                Some(s) => {
-                    return Err(CliError::Usage(format!(
-                        "--expires-in-s {s}: 1 to 315360000 (10 years)"
-                    )));
-                }
-            };
+            let expires_at = auth::key_expiry(expires_in_s)
+                .map_err(|reason| CliError::Usage(format!("--expires-in-s {reason}")))?;
             let role = Role::parse(&role).ok_or_else(|| {
                 CliError::Usage(format!(
                     "--role `{role}`: operator, admin, clinician or device"
@@ -307,17 +298,11 @@ fn revoke_key(db: &Path, id: &str) -> Result<(), CliError> {
             .await
             .map_err(|e| CliError::Usage(format!("opening {}: {e}", db.display())))?;
         let err = |e: crate::store::StoreError| CliError::Usage(e.to_string());
-        let before = store.key_by_id(id).await.map_err(err)?;
-        let Some(before) = before else {
+        let Some((k, revoked_now)) = store.revoke_key(id).await.map_err(err)? else {
             store.close().await;
             return Err(CliError::Usage(format!("--id `{id}`: no such key")));
         };
-        let k = store
-            .revoke_key(id)
-            .await
-            .map_err(err)?
-            .ok_or_else(|| CliError::Usage(format!("--id `{id}`: no such key")))?;
-        if before.revoked_at.is_none() {
+        if revoked_now {
             store
                 .audit(
                     Some(&k.clinic_id),

@@ -75,6 +75,23 @@ pub fn new_key() -> Result<(String, String), String> {
     Ok((key, h))
 }
 
+/// The longest lifetime a key may be given (10 years of 365 days).
+pub const MAX_KEY_LIFETIME_S: u64 = 10 * 365 * 86_400;
+
+/// The expiry of a key made now that lives `expires_in_s` (None: no expiry), or why the
+/// lifetime is refused (1 s to [`MAX_KEY_LIFETIME_S`]); for the API and the CLI alike.
+pub fn key_expiry(expires_in_s: Option<u64>) -> Result<Option<String>, String> {
+    match expires_in_s {
+        None => Ok(None),
+        Some(s @ 1..=MAX_KEY_LIFETIME_S) => Ok(Some(crate::store::rfc3339_after(
+            std::time::Duration::from_secs(s),
+        ))),
+        Some(s) => Err(format!(
+            "{s}: must be 1 to {MAX_KEY_LIFETIME_S} s (10 years)"
+        )),
+    }
+}
+
 /// A new id with a type prefix: `pat_` and 16 hex digits.
 pub fn new_id(prefix: &str) -> String {
     format!("{prefix}_{}", hex(&random_bytes::<8>()))

@@ -2,7 +2,7 @@
 //! clinic's admin its own clinic's keys (issue 20's tenancy).
 
 use super::*;
-use crate::store::{KeyRow, NewKey, rfc3339_after};
+use crate::store::{KeyRow, NewKey};
 
 impl Service {
     pub async fn create_clinic(
@@ -92,18 +92,8 @@ impl Service {
         if req.label.len() > 200 {
             return Err(ApiError::invalid("label", "at most 200 characters"));
         }
-        let expires_at = match req.expires_in_s {
-            None => None,
-            Some(s @ 1..=MAX_KEY_LIFETIME_S) => {
-                Some(rfc3339_after(std::time::Duration::from_secs(s)))
-            }
-            Some(s) => {
-                return Err(ApiError::invalid(
-                    "expires_in_s",
-                    format!("{s}: must be 1 to {MAX_KEY_LIFETIME_S} s (10 years)"),
-                ));
-            }
-        };
+        let expires_at = auth::key_expiry(req.expires_in_s)
+            .map_err(|reason| ApiError::invalid("expires_in_s", reason))?;
         match (req.role, &req.session_id) {
             (Role::Device, None) => {
                 return Err(ApiError::invalid(
@@ -180,13 +170,12 @@ impl Service {
             ApiError::NotFound(_) => not_found("key", key_id),
             e => e,
         })?;
-        let was_revoked = row.revoked_at.is_some();
-        let row = self
+        let (row, revoked_now) = self
             .store
-            .revoke_key(key_id)
+            .revoke_key(&row.id)
             .await?
             .ok_or_else(|| not_found("key", key_id))?;
-        if !was_revoked {
+        if revoked_now {
             self.audit(
                 caller,
                 "key.revoke",
@@ -222,9 +211,6 @@ impl Service {
         Ok(Page::of(rows, size, |k| k.id.clone()).map(api_key))
     }
 }
-
-/// The longest lifetime a key may be given (10 years of 365 days).
-const MAX_KEY_LIFETIME_S: u64 = 10 * 365 * 86_400;
 
 /// A stored key as the API shows it: never the key itself.
 fn api_key(k: KeyRow) -> ApiKey {

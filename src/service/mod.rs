@@ -102,10 +102,7 @@ impl ApiError {
     pub fn public_message(&self) -> String {
         match self {
             ApiError::Internal(detail) => {
-                let id: String = auth::random_bytes::<6>()
-                    .iter()
-                    .map(|b| format!("{b:02x}"))
-                    .collect();
+                let id = auth::new_id("err");
                 tracing::error!(correlation_id = %id, error = %detail, "internal error");
                 format!("internal error (correlation id {id}); the server's log has the cause")
             }

@@ -332,14 +332,17 @@ impl Store {
     }
 
     /// Revoke key `id` now; a key revoked already keeps its first time. The key as it is
-    /// after, `None` if there is none.
-    pub async fn revoke_key(&self, id: &str) -> R<Option<KeyRow>> {
-        sqlx::query("UPDATE api_keys SET revoked_at = ?1 WHERE id = ?2 AND revoked_at IS NULL")
-            .bind(now_rfc3339())
-            .bind(id)
-            .execute(&self.write)
-            .await?;
-        self.key_by_id(id).await
+    /// after and whether this call revoked it (so that it is audited once), `None` if
+    /// there is no such key.
+    pub async fn revoke_key(&self, id: &str) -> R<Option<(KeyRow, bool)>> {
+        let changed =
+            sqlx::query("UPDATE api_keys SET revoked_at = ?1 WHERE id = ?2 AND revoked_at IS NULL")
+                .bind(now_rfc3339())
+                .bind(id)
+                .execute(&self.write)
+                .await?
+                .rows_affected();
+        Ok(self.key_by_id(id).await?.map(|k| (k, changed == 1)))
     }
 
     /// Revoke every device key of session `session_id` still in force (its close); how

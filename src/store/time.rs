@@ -5,10 +5,7 @@ use std::time::{SystemTime, UNIX_EPOCH};
 
 /// Now as `YYYY-MM-DDTHH:MM:SS.mmmZ`.
 pub fn now_rfc3339() -> String {
-    let d = SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .unwrap_or_default();
-    format_unix_ms(d.as_millis() as i64)
+    rfc3339_after(std::time::Duration::ZERO)
 }
 
 /// The time `after` from now, as [`now_rfc3339`] writes it (a key's expiry).
