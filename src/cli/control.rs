@@ -49,6 +49,10 @@ pub enum ControlCommand {
         /// Stimulation update rate (Hz).
         #[arg(long, default_value_t = 30.0)]
         update_hz: f64,
+        /// Write every reach (waypoints, and the wrist, excitation and commands at each
+        /// update) as JSON to this file.
+        #[arg(long)]
+        out: Option<PathBuf>,
         #[arg(long)]
         json: bool,
     },
@@ -131,8 +135,12 @@ pub fn run(cmd: ControlCommand) -> Result<(), CliError> {
             to,
             min_distance_m,
             update_hz,
+            out,
             json,
         } => {
+            if let Some(out) = &out {
+                io::check_writable(out)?;
+            }
             let (plant, id) = load(&model, &ident)?;
             let knowledge = ArmKnowledge::new(&id, &plant)?;
             let map = FeasibilityMap::from_json(&io::read_text(&feasibility)?)?;
@@ -175,6 +183,11 @@ pub fn run(cmd: ControlCommand) -> Result<(), CliError> {
                 .map(|&s| reach(&plant, &knowledge, &map, s, target, &settings))
                 .collect::<Result<Vec<_>, _>>()?;
             let summary = summarise(&results, &knowledge.group_names);
+            if let Some(out) = &out {
+                let text = serde_json::to_string(&results)
+                    .map_err(|e| CliError::Usage(format!("--out: {e}")))?;
+                io::write_atomic(out, text.as_bytes())?;
+            }
             if json {
                 println!(
                     "{}",

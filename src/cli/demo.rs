@@ -17,6 +17,8 @@ pub struct DemoOptions {
     pub out: PathBuf,
     pub seed: Option<u64>,
     pub profile: Option<PathBuf>,
+    /// The stimulated groups ([`crate::ident::identify::stim_groups`]).
+    pub stim: Vec<String>,
 }
 
 pub fn demo(options: &DemoOptions) -> Result<(), CliError> {
@@ -30,7 +32,10 @@ pub fn demo(options: &DemoOptions) -> Result<(), CliError> {
     profile
         .validate_for(&model)
         .map_err(|e| CliError::Usage(format!("profile: {e}")))?;
-    let mut settings = RehabSettings::default();
+    let mut settings = RehabSettings {
+        stim: options.stim.clone(),
+        ..RehabSettings::default()
+    };
     if let Some(seed) = options.seed {
         profile.seed = seed;
         settings.seed = seed;

@@ -70,7 +70,19 @@ pub fn identify(
         let models: serde_json::Map<String, serde_json::Value> = id
             .validation
             .iter()
-            .map(|(k, v)| (k.clone(), serde_json::json!({"semiparametric": v.semiparametric, "parametric": v.parametric, "gp": v.gp})))
+            .map(|(k, v)| {
+                let passive = k == "passive";
+                (
+                    k.clone(),
+                    serde_json::json!({
+                        "of_largest_torque": v.of_largest_torque,
+                        "meets_bar": v.meets_bar(passive),
+                        "semiparametric": v.semiparametric,
+                        "parametric": v.parametric,
+                        "gp": v.gp,
+                    }),
+                )
+            })
             .collect();
         let outj = serde_json::json!({
             "protocol_wall_s": protocol_wall_s,
@@ -89,16 +101,25 @@ pub fn identify(
             id.model_name, id.targets_used, id.targets_flagged
         );
         println!(
-            "held-out error (RMS error / RMS torque) on {} targets:",
-            id.data.held_out.len()
+            "held-out error on {} targets: RMS error / largest observed torque (the bar: \
+             p ≤ {:.0} %, each R_j ≤ {:.0} %), and RMS error / RMS torque per variant:",
+            id.data.held_out.len(),
+            identify::PASSIVE_BAR * 100.0,
+            identify::MUSCLE_BAR * 100.0
         );
         println!(
-            "{:<22} {:>15} {:>11} {:>8}",
-            "model", "semiparametric", "parametric", "GP"
+            "{:<22} {:>10} {:>5} {:>15} {:>11} {:>8}",
+            "model", "of largest", "bar", "semiparametric", "parametric", "GP"
         );
         for (k, v) in &id.validation {
             println!(
-                "{k:<22} {:>14.1}% {:>10.1}% {:>7.1}%",
+                "{k:<22} {:>9.1}% {:>5} {:>14.1}% {:>10.1}% {:>7.1}%",
+                100.0 * v.of_largest_torque.unwrap_or(f64::NAN),
+                if v.meets_bar(k == "passive") {
+                    "met"
+                } else {
+                    "above"
+                },
                 100.0 * v.semiparametric,
                 100.0 * v.parametric,
                 100.0 * v.gp

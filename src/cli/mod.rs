@@ -46,6 +46,11 @@ pub enum Command {
         /// A patient profile JSON (`physio::PatientProfile`) instead of the default.
         #[arg(long)]
         profile: Option<PathBuf>,
+        /// The stimulated groups (comma-separated): `schearer9` (the 9 Schearer
+        /// channels), `thesis` (triceps and anterior deltoid, the thesis's stroke study),
+        /// or channels and model groups.
+        #[arg(long, value_delimiter = ',', default_value = "schearer9")]
+        stim: Vec<String>,
     },
     /// Simulate a scenario and write the trajectory as CSV.
     Simulate {
@@ -147,11 +152,13 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             out,
             seed,
             profile,
+            stim,
         } => demo::demo(&demo::DemoOptions {
             json,
             out,
             seed,
             profile,
+            stim,
         }),
         Command::Simulate {
             model,

@@ -142,6 +142,8 @@ pub fn init_logging(json: bool) {
 fn runtime() -> Result<tokio::runtime::Runtime, CliError> {
     tokio::runtime::Builder::new_multi_thread()
         .enable_all()
+        // The workers carry every tick's frames and updates (`service::priority`).
+        .on_thread_start(crate::service::priority::short_slice)
         .build()
         .map_err(|e| CliError::Usage(format!("cannot start the async runtime: {e}")))
 }

@@ -158,6 +158,11 @@ impl FeasibilityMap {
     }
 }
 
+/// Makes the patient side of each hold: the thesis's paralysed subject
+/// ([`PatientSide::paralysed`]), or a patient whose own effort is in the loop (the
+/// thesis's stroke set-up, where 2 stimulated muscles alone hold nothing).
+pub type SideFactory<'a> = dyn Fn() -> Result<PatientSide<'a>, ControlError> + Sync + 'a;
+
 /// Hold `goal` from rest at joint angles `q` for `hold_s` with the thesis's simulated
 /// subject ([`PatientSide::paralysed`]) in the one treatment loop: the mean wrist error
 /// over the last 10 % of the hold's updates (m).
@@ -168,12 +173,25 @@ pub fn hold_error(
     goal: &Goal,
     settings: &FeasibilitySettings,
 ) -> Result<f64, ControlError> {
+    let side = PatientSide::paralysed(knowledge.ngroups());
+    hold_error_with(plant, knowledge, q, goal, settings, side)
+}
+
+/// [`hold_error`] with another patient side.
+pub fn hold_error_with(
+    plant: &Plant,
+    knowledge: &ArmKnowledge,
+    q: &[f64],
+    goal: &Goal,
+    settings: &FeasibilitySettings,
+    side: PatientSide<'_>,
+) -> Result<f64, ControlError> {
     let mut lp = TreatmentLoop::placed(
         plant,
         knowledge,
         settings.loop_settings.clone(),
         settings.controller.clone(),
-        PatientSide::paralysed(knowledge.ngroups()),
+        side,
         q,
     )?;
     lp.set_goal(goal.clone());
@@ -214,6 +232,21 @@ pub fn build_map_cancellable(
     progress: &(dyn Fn(usize, usize) + Sync),
     cancel: &std::sync::atomic::AtomicBool,
 ) -> Result<FeasibilityMap, ControlError> {
+    let m = knowledge.ngroups();
+    let paralysed = move || Ok(PatientSide::paralysed(m));
+    build_map_with(plant, id, knowledge, settings, &paralysed, progress, cancel)
+}
+
+/// [`build_map_cancellable`] with the patient side of [`SideFactory`] in every hold.
+pub fn build_map_with(
+    plant: &Plant,
+    id: &Identified,
+    knowledge: &ArmKnowledge,
+    settings: &FeasibilitySettings,
+    side: &SideFactory<'_>,
+    progress: &(dyn Fn(usize, usize) + Sync),
+    cancel: &std::sync::atomic::AtomicBool,
+) -> Result<FeasibilityMap, ControlError> {
     use std::sync::atomic::Ordering;
     settings.validate()?;
     let targets = settings
@@ -241,7 +274,7 @@ pub fn build_map_cancellable(
             if cancel.load(Ordering::Relaxed) {
                 return None;
             }
-            let p = try_point(plant, knowledge, settings, &seeds, t);
+            let p = try_point(plant, knowledge, settings, side, &seeds, t);
             let k = done.fetch_add(1, Ordering::Relaxed) + 1;
             progress(k, total);
             Some(p)
@@ -263,6 +296,7 @@ fn try_point(
     plant: &Plant,
     knowledge: &ArmKnowledge,
     settings: &FeasibilitySettings,
+    side: &SideFactory<'_>,
     seeds: &[(&[f64; 3], &[f64])],
     target_m: [f64; 3],
 ) -> FeasiblePoint {
@@ -292,7 +326,8 @@ fn try_point(
         config_rad: config_angles(plant, &q),
         q_rad: q.clone(),
     };
-    match hold_error(plant, knowledge, &q, &goal, settings) {
+    let held = side().and_then(|side| hold_error_with(plant, knowledge, &q, &goal, settings, side));
+    match held {
         Ok(err) => FeasiblePoint {
             wrist_m: target_m,
             config_rad: goal.config_rad,

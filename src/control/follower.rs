@@ -30,7 +30,13 @@ pub struct FollowerSettings {
     pub path: PathOptions,
     /// Time on each waypoint (s); Wolf & Schearer use 1.3 s.
     pub time_switch_s: f64,
-    /// Time over which the goal glides from one waypoint to the next (s); 0 jumps.
+    /// Time over which the goal glides from one waypoint to the next (s); 0 jumps. A step
+    /// of the goal is a step of the PID's force and of q_d, which rings at the loop's
+    /// 2–3 Hz (issue 22). On the default arm, 20 starts at least 25 cm from each of the
+    /// 960-point map's extreme feasible points (`fesarm control reach`), 0 against 0.6 s:
+    /// lowest z 26.5 against 15.4 mm median, 25 against 95 % success; the issue-4 target
+    /// 10.8 against 6.1 mm (100 % both); the largest change of u in one update 0.61–0.76
+    /// against 0.29–0.58. 1.0 s is no better and slower.
     pub goal_ramp_s: f64,
     /// Extra periods for a waypoint missed at its switch.
     pub retries: usize,
@@ -50,7 +56,7 @@ impl Default for FollowerSettings {
                 ..PathOptions::default()
             },
             time_switch_s: 1.3,
-            goal_ramp_s: 0.0,
+            goal_ramp_s: 0.6,
             retries: 2,
             on_miss: OnMiss::MoveOn,
             tolerance_m: 0.02,
@@ -83,6 +89,9 @@ impl FollowerSettings {
 pub struct TracePoint {
     pub t_s: f64,
     pub wrist_m: [f64; 3],
+    /// The plant's joint angles (rad).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub q_rad: Vec<f64>,
     /// Index of the waypoint being held.
     pub waypoint: usize,
     /// Distance to that waypoint (m).
@@ -235,6 +244,7 @@ pub fn reach_with(
                 trace.push(TracePoint {
                     t_s: lp.t_s(),
                     wrist_m: w,
+                    q_rad: lp.q_rad().to_vec(),
                     waypoint: k,
                     error_m: distance_m(&w, &goal.wrist_m),
                     u: tick.u_applied,

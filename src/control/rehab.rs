@@ -21,7 +21,7 @@
 //! Deterministic for a profile and seed; trials run in parallel.
 
 use super::assist::AssistSettings;
-use super::feasibility::{FeasibilityMap, FeasibilitySettings, build_map};
+use super::feasibility::{FeasibilityMap, FeasibilitySettings, build_map_with};
 use super::follower::{FollowerSettings, ReachResult, median, random_starts, reach_with};
 use super::path::PathStart;
 use super::statics::{ArmKnowledge, ControlError, ControllerSettings, StaticController, invalid};
@@ -44,6 +44,10 @@ pub const CONTROLLERS: [&str; 3] = ["emg_influenced", "emg_triggered", "open_loo
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct RehabSettings {
+    /// The stimulated groups ([`identify::stim_groups`]): `thesis` (the stroke study's
+    /// triceps and anterior deltoid), `schearer9`, or any list. The patient's own effort
+    /// moves the 9 Schearer channels' muscles whatever is stimulated.
+    pub stim: Vec<String>,
     pub sessions: usize,
     pub starts: usize,
     pub repetitions: usize,
@@ -72,6 +76,7 @@ pub struct RehabSettings {
 impl Default for RehabSettings {
     fn default() -> Self {
         RehabSettings {
+            stim: vec!["schearer9".to_string()],
             sessions: 5,
             starts: 5,
             repetitions: 3,
@@ -262,11 +267,15 @@ pub fn run_course(
         .map_err(|e| invalid("profile", e.to_string()))?;
     let h_s = settings.follower.loop_settings.h_s;
     let fit = FitOptions::default();
-    let groups = identify::stim_groups(model, &[])?;
+    let groups = identify::stim_groups(model, &settings.stim)?;
+    // The patient's intent comes from the unimpaired arm's model of all 9 channels: their
+    // own effort is not confined to the stimulated muscles.
+    let own_groups = identify::stim_groups(model, &[])?;
     let healthy_arm = Plant::new(model.clone())?;
-    let healthy_id = identify::identify(&healthy_arm, &settings.ident, &groups, &fit, &|d, t| {
-        progress(Stage::HealthyIdentification, d, t)
-    })?;
+    let healthy_id =
+        identify::identify(&healthy_arm, &settings.ident, &own_groups, &fit, &|d, t| {
+            progress(Stage::HealthyIdentification, d, t)
+        })?;
     let healthy = ArmKnowledge::new(&healthy_id, &healthy_arm)?;
 
     let mut day_profile = profile.clone();
@@ -302,10 +311,37 @@ pub fn run_course(
         };
         let knowledge = ArmKnowledge::new(&id, &arm)?;
         let stage = Stage::FeasibilityMap { session: index };
-        let mut map = build_map(&arm, &id, &knowledge, &settings.map, &|d, t| {
-            progress(stage, d, t)
-        })?;
-        let target_index = settings.target_index();
+        // The map of what the day's patient holds with the EMG-influenced controller:
+        // their own effort in the loop, as in the trials (with the thesis's 2 muscles,
+        // stimulation alone holds no point).
+        let map_seed = settings.seed ^ ((index as u64) << 40) ^ 0x006d_6170;
+        let side = || {
+            patient_side(
+                model,
+                &healthy,
+                &day_profile,
+                settings,
+                knowledge.ngroups(),
+                map_seed,
+                Stimulation::EmgInfluenced,
+            )
+        };
+        let mut map = build_map_with(
+            &arm,
+            &id,
+            &knowledge,
+            &settings.map,
+            &side,
+            &|d, t| progress(stage, d, t),
+            &std::sync::atomic::AtomicBool::new(false),
+        )?;
+        if first.is_none() {
+            first = Some(FirstSession::new(&map, &knowledge, &arm, settings)?);
+        }
+        let plan = first
+            .as_mut()
+            .ok_or_else(|| invalid("sessions", "no first session"))?;
+        let target_index = plan.target_index;
         let target_held = map.points.get(target_index).is_some_and(|p| p.feasible);
         let feasible_points = map.feasible().count();
         // The task's target stays the task's target: a day on which the map's hold test
@@ -318,12 +354,6 @@ pub fn run_course(
             p.feasible = true;
         }
         let (feasible, set) = map.feasible_set()?;
-        if first.is_none() {
-            first = Some(FirstSession::new(&map, &knowledge, &arm, settings)?);
-        }
-        let plan = first
-            .as_mut()
-            .ok_or_else(|| invalid("sessions", "no first session"))?;
         // Today's map: the feasible point nearest each start (the feasible set changes
         // as the patient does).
         let starts: Vec<usize> = plan
@@ -462,6 +492,8 @@ fn day_start(
 
 /// What the first session fixes for the whole course.
 struct FirstSession {
+    /// The task's target among the map's points.
+    target_index: usize,
     target_m: [f64; 3],
     starts_m: Vec<[f64; 3]>,
     /// The first session's model's excitation holding the target (the triggered pattern).
@@ -478,20 +510,43 @@ impl FirstSession {
         arm: &Plant,
         settings: &RehabSettings,
     ) -> Result<FirstSession, ControlError> {
-        let target = map
+        let grid_target = map
             .points
             .get(settings.target_index())
             .ok_or_else(|| invalid("target_grid", "outside the map"))?;
-        if !target.feasible {
+        // The task's target: the grid point, or where the first session's map does not
+        // hold it (the thesis's 2 muscles hold less of the workspace than 9), the held
+        // point nearest it.
+        let held = map.feasible().count();
+        if held < settings.starts + 1 {
             return Err(invalid(
-                "target_grid",
+                "stim",
                 format!(
-                    "the target {:?} is not held in the first session: {}",
-                    target.wrist_m,
-                    target.reason.as_deref().unwrap_or("not feasible")
+                    "with the groups {:?} the first session's map holds {held} of {} points: \
+                     too few for a target and {} starts (the patient cannot hold the arm \
+                     with these muscles and their own effort)",
+                    knowledge.group_names,
+                    map.points.len(),
+                    settings.starts
                 ),
             ));
         }
+        let target_index = if grid_target.feasible {
+            settings.target_index()
+        } else {
+            let (feasible, set) = map.feasible_set().map_err(|_| {
+                invalid(
+                    "target_grid",
+                    format!(
+                        "the first session's map holds no point; the target {:?}: {}",
+                        grid_target.wrist_m,
+                        grid_target.reason.as_deref().unwrap_or("not feasible")
+                    ),
+                )
+            })?;
+            feasible[set.nearest(grid_target.wrist_m)?.0]
+        };
+        let target = &map.points[target_index];
         let starts = random_starts(
             map,
             target.wrist_m,
@@ -505,12 +560,46 @@ impl FirstSession {
         let goal = target.goal();
         let pattern = ctl.update(arm, &target.q_rad, &goal, 0.0)?.u;
         Ok(FirstSession {
+            target_index,
             target_m: target.wrist_m,
             starts_m: starts.iter().map(|&s| map.points[s].wrist_m).collect(),
             trigger_pattern: pattern,
             replay: Vec::new(),
         })
     }
+}
+
+/// The patient in the loop (their intent, their EMG, the policy, recruitment and limits)
+/// for `groups` stimulated groups, rested, with the noise of `seed`.
+fn patient_side<'a>(
+    model: &Model,
+    healthy: &'a ArmKnowledge,
+    profile: &PatientProfile,
+    s: &RehabSettings,
+    groups: usize,
+    seed: u64,
+    policy: Stimulation,
+) -> Result<PatientSide<'a>, ControlError> {
+    let mut profile = profile.clone();
+    profile.seed ^= seed;
+    let patient = VirtualPatient::new(model, &profile, s.follower.loop_settings.h_s)
+        .map_err(|e| invalid("profile", e.to_string()))?;
+    let emg = EmgSettings {
+        seed: s.emg.seed ^ seed,
+        ..s.emg.clone()
+    };
+    let (sensor, front) = VirtualEmg::new(&emg, groups)?;
+    Ok(PatientSide {
+        assist: s.assist.clone(),
+        policy,
+        emg: Some(front),
+        recruitment: Recruitment::uniform(s.recruitment, groups)
+            .map_err(|e| invalid("recruitment", e.to_string()))?,
+        limits: s.patient_limits(groups),
+        patient: Some(patient),
+        intent: Box::new(HealthyIntent::new(healthy)?),
+        sensor: Some(Box::new(sensor)),
+    })
 }
 
 struct TrialContext<'a> {
@@ -544,27 +633,15 @@ impl TrialContext<'_> {
                 ^ repetition as u64,
         )
         .next_u64();
-        let mut profile = self.profile.clone();
-        profile.seed ^= trial_seed;
-        let patient = VirtualPatient::new(self.model, &profile, s.follower.loop_settings.h_s)
-            .map_err(|e| invalid("profile", e.to_string()))?;
-        let emg = EmgSettings {
-            seed: s.emg.seed ^ trial_seed,
-            ..s.emg.clone()
-        };
-        let m = self.knowledge.ngroups();
-        let (sensor, front) = VirtualEmg::new(&emg, m)?;
-        let side = PatientSide {
-            assist: s.assist.clone(),
-            policy: stimulation,
-            emg: Some(front),
-            recruitment: Recruitment::uniform(s.recruitment, m)
-                .map_err(|e| invalid("recruitment", e.to_string()))?,
-            limits: s.patient_limits(m),
-            patient: Some(patient),
-            intent: Box::new(HealthyIntent::new(self.healthy, self.knowledge)?),
-            sensor: Some(Box::new(sensor)),
-        };
+        let side = patient_side(
+            self.model,
+            self.healthy,
+            self.profile,
+            s,
+            self.knowledge.ngroups(),
+            trial_seed,
+            stimulation,
+        )?;
         let result = match reach_with(
             self.arm,
             self.knowledge,

@@ -146,7 +146,8 @@ pub struct PidGains {
     /// 50 mm at Kd = 0, 5.3 mm at 15 and 6.0 mm at 30; the 960-point map holds 183, 360
     /// and 337 points; 20 reaches to the acceptance target end with a median 237, 11.1
     /// and 8.2 mm (success 0, 100, 95 %), and to the map's corner [−0.001, −0.298,
-    /// −0.120] m with 28.8, 17.1 and 16.6 mm (25, 90, 75 %). Hence 15.
+    /// −0.120] m with 28.8, 17.1 and 16.6 mm (25, 90, 75 %). Hence 15. (Measured with
+    /// step goals, before `FollowerSettings::goal_ramp_s` became 0.6 s.)
     pub kd_ns_per_m: f64,
     /// Anti-windup: the integral term's force is held within ± this per axis (N).
     pub integral_limit_n: f64,

@@ -48,18 +48,10 @@ pub struct HealthyIntent<'k> {
 }
 
 impl<'k> HealthyIntent<'k> {
-    /// `healthy` is the unimpaired arm's identified model; it must have the patient
-    /// model's stimulation groups.
-    pub fn new(
-        healthy: &'k ArmKnowledge,
-        patient_knowledge: &ArmKnowledge,
-    ) -> Result<Self, ControlError> {
-        if healthy.group_names != patient_knowledge.group_names {
-            return Err(invalid(
-                "healthy",
-                "the healthy and the patient's models have different stimulation groups",
-            ));
-        }
+    /// `healthy` is the unimpaired arm's identified model, over the groups the patient
+    /// moves voluntarily (which may be more than the stimulated ones); its intent is per
+    /// plant element.
+    pub fn new(healthy: &'k ArmKnowledge) -> Result<Self, ControlError> {
         Ok(HealthyIntent {
             healthy: StaticController::new(healthy, ControllerSettings::feedforward())?,
             intent: vec![0.0; healthy.ngroups()],

@@ -27,9 +27,11 @@ pub enum IdentError {
     #[error("fitting `{model}`: {source}")]
     Fit { model: String, source: GpError },
     #[error(
-        "unknown stimulation group `{0}`: use a channel ({1}) or a muscle group or element of the model"
+        "unknown stimulation group `{0}`: use a set-up or a channel ({1}) or a muscle group or element of the model"
     )]
     UnknownGroup(String, String),
+    #[error("stimulation group `{0}` is named twice")]
+    DuplicateGroup(String),
     #[error("only {used} usable targets for `{model}`; at least {needed} are needed")]
     TooFewTargets {
         model: String,
@@ -55,9 +57,31 @@ pub struct StimGroup {
     pub elements: Vec<String>,
 }
 
-/// The 9 channels of the Schearer-lab controller, each as the model groups that make it
-/// up in DAS3 and in the default arm.
-const SCHEARER_CHANNELS: [(&str, &[&str]); 9] = [
+/// The stimulation set-ups by name: `thesis`, the stroke study's 2 surface channels
+/// (thesis Table 3.1 and §3.3: triceps and anterior deltoid), and `schearer9`, the 9
+/// channels of the Schearer-lab spinal-cord-injury controller.
+pub const STIM_SETUPS: [(&str, &[&str]); 2] = [
+    ("thesis", &["triceps", "anterior_deltoid"]),
+    (
+        "schearer9",
+        &[
+            "triceps",
+            "deltoids",
+            "latissimus_dorsi",
+            "serratus_anterior",
+            "biceps_brachialis",
+            "supra_infraspinatus",
+            "rhomboids",
+            "lower_pectoralis",
+            "upper_pectoralis",
+        ],
+    ),
+];
+
+/// The stimulation channels, each as the model groups that make it up in DAS3 and in the
+/// default arm: the 9 of the Schearer-lab controller, then the thesis's anterior deltoid
+/// (DAS3's clavicular deltoid).
+const CHANNELS: [(&str, &[&str]); 10] = [
     ("triceps", &["triceps", "tric_long", "tric_lat", "tric_med"]),
     (
         "deltoids",
@@ -82,6 +106,7 @@ const SCHEARER_CHANNELS: [(&str, &[&str]); 9] = [
     ("rhomboids", &["rhomboids", "rhomboid"]),
     ("lower_pectoralis", &["pect_maj_stern", "pect_maj_t"]),
     ("upper_pectoralis", &["pect_maj_clav", "pect_maj_c"]),
+    ("anterior_deltoid", &["delt_ant", "delt_clav"]),
 ];
 
 fn channel(model: &Model, name: &str, members: &[&str]) -> Option<StimGroup> {
@@ -97,34 +122,42 @@ fn channel(model: &Model, name: &str, members: &[&str]) -> Option<StimGroup> {
     })
 }
 
-/// Stimulation groups by name: a Schearer channel (`triceps`, `deltoids`, …), or any
-/// muscle group or element of the model. An empty list gives the 9 Schearer channels.
+/// Stimulation groups by name: a set-up of [`STIM_SETUPS`] (`thesis`, `schearer9`), a
+/// channel (`triceps`, `anterior_deltoid`, …), or any muscle group or element of the
+/// model. An empty list is `schearer9`. A name given twice is an error.
 pub fn stim_groups(model: &Model, names: &[String]) -> Result<Vec<StimGroup>, IdentError> {
-    let all = || {
-        SCHEARER_CHANNELS
+    let known = || {
+        STIM_SETUPS
             .iter()
             .map(|(n, _)| *n)
+            .chain(CHANNELS.iter().map(|(n, _)| *n))
             .collect::<Vec<_>>()
             .join(", ")
     };
+    let setup = |n: &str| STIM_SETUPS.iter().find(|(s, _)| *s == n).map(|(_, c)| *c);
+    let mut expanded: Vec<&str> = Vec::new();
     if names.is_empty() {
-        return SCHEARER_CHANNELS
-            .iter()
-            .map(|(n, m)| {
-                channel(model, n, m).ok_or_else(|| IdentError::UnknownGroup(n.to_string(), all()))
-            })
-            .collect();
+        expanded.extend(setup("schearer9").unwrap_or_default());
     }
-    names
-        .iter()
-        .map(|n| {
-            let found = match SCHEARER_CHANNELS.iter().find(|(c, _)| c == n) {
-                Some((c, m)) => channel(model, c, m),
-                None => channel(model, n, &[n.as_str()]),
-            };
-            found.ok_or_else(|| IdentError::UnknownGroup(n.clone(), all()))
-        })
-        .collect()
+    for n in names {
+        match setup(n) {
+            Some(channels) => expanded.extend(channels),
+            None => expanded.push(n),
+        }
+    }
+    let mut groups: Vec<StimGroup> = Vec::with_capacity(expanded.len());
+    for n in expanded {
+        let found = match CHANNELS.iter().find(|(c, _)| *c == n) {
+            Some((c, m)) => channel(model, c, m),
+            None => channel(model, n, &[n]),
+        };
+        let g = found.ok_or_else(|| IdentError::UnknownGroup(n.to_string(), known()))?;
+        if groups.iter().any(|h| h.name == g.name) {
+            return Err(IdentError::DuplicateGroup(g.name));
+        }
+        groups.push(g);
+    }
+    Ok(groups)
 }
 
 /// What the protocol measured at one target, as torques.
@@ -339,13 +372,35 @@ pub fn identify(
 }
 
 /// Held-out error of the three variants, as RMS error over the held-out targets divided
-/// by the RMS torque magnitude (fractions).
+/// by the RMS torque magnitude (fractions), and the stored (semiparametric) model's
+/// error by the measure of its bar.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct VariantErrors {
     pub semiparametric: f64,
     pub parametric: f64,
     pub gp: f64,
+    /// The semiparametric model's RMS error magnitude over the held-out targets divided
+    /// by the largest torque magnitude observed for that model (training and held-out
+    /// targets): the measure of Schearer et al. (2014), on which the bar is p ≤ 15 % and
+    /// every R_j ≤ 20 % ([`PASSIVE_BAR`], [`MUSCLE_BAR`]). Absent from files written
+    /// before it was kept (and then not written, so that their hash stays theirs).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub of_largest_torque: Option<f64>,
+}
+
+/// The bar on p̂'s held-out error, as [`VariantErrors::of_largest_torque`].
+pub const PASSIVE_BAR: f64 = 0.15;
+/// The bar on each R̂_j's held-out error, as [`VariantErrors::of_largest_torque`].
+pub const MUSCLE_BAR: f64 = 0.20;
+
+impl VariantErrors {
+    /// Whether the stored model meets its bar (`passive`: p̂'s, else an R̂_j's); a file
+    /// without the measure does not.
+    pub fn meets_bar(&self, passive: bool) -> bool {
+        let bar = if passive { PASSIVE_BAR } else { MUSCLE_BAR };
+        self.of_largest_torque.is_some_and(|e| e <= bar)
+    }
 }
 
 /// An identified arm: p(q) and R_j(q) for every stimulation group, with its provenance.
@@ -375,6 +430,29 @@ const MIN_TARGETS: usize = 16;
 /// the prior carries the basis weights, so fewer targets update them (Bayesian
 /// re-identification, thesis §5.3 and issue 5).
 const MIN_TARGETS_WITH_PRIOR: usize = 8;
+
+/// RMS over `held` of the error magnitude, divided by the largest torque magnitude in
+/// `held` and `training` ([`VariantErrors::of_largest_torque`]).
+fn error_of_largest(model: &TorqueModel, held: &[TorquePair], training: &[TorquePair]) -> f64 {
+    let norm = |t: &[f64; N_OUT]| t.iter().map(|v| v * v).sum::<f64>().sqrt();
+    let largest = held
+        .iter()
+        .chain(training)
+        .map(|(_, t)| norm(t))
+        .fold(0.0, f64::max);
+    let sq: f64 = held
+        .iter()
+        .map(|(q, t)| {
+            let p = model.predict_mean(q);
+            (0..N_OUT).map(|k| (p[k] - t[k]).powi(2)).sum::<f64>()
+        })
+        .sum();
+    if largest > 0.0 && !held.is_empty() {
+        (sq / held.len() as f64).sqrt() / largest
+    } else {
+        f64::NAN
+    }
+}
 
 fn rel_error(model: &TorqueModel, samples: &[TorquePair]) -> f64 {
     let (mut err, mut mag) = (0.0, 0.0);
@@ -576,19 +654,21 @@ pub fn fit_pairs(
         .map(|g| fit_variants(g + 1, &training[g + 1]))
         .collect::<Result<_, _>>()?;
     let mut validation = BTreeMap::new();
-    let score = |fits: &[TorqueModel; 3], held: &[TorquePair]| VariantErrors {
-        semiparametric: rel_error(&fits[0], held),
-        parametric: rel_error(&fits[1], held),
-        gp: rel_error(&fits[2], held),
-    };
+    let score =
+        |fits: &[TorqueModel; 3], held: &[TorquePair], training: &[TorquePair]| VariantErrors {
+            semiparametric: rel_error(&fits[0], held),
+            parametric: rel_error(&fits[1], held),
+            gp: rel_error(&fits[2], held),
+            of_largest_torque: Some(error_of_largest(&fits[0], held, training)),
+        };
     validation.insert(
         names[0].clone(),
-        score(&passive_fits, &passive_pairs(&data.held_out)),
+        score(&passive_fits, &passive_pairs(&data.held_out), &training[0]),
     );
     for (g, fits) in group_fits.iter().enumerate() {
         validation.insert(
             names[g + 1].clone(),
-            score(fits, &group_pairs(&data.held_out, g)),
+            score(fits, &group_pairs(&data.held_out, g), &training[g + 1]),
         );
     }
     let targets_flagged = data.training.iter().filter(|s| s.flag.is_some()).count();
@@ -680,6 +760,34 @@ impl Identified {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn set_ups_expand_to_their_channels() {
+        let model = crate::model::default_arm::default_model();
+        let names = |list: &[&str]| -> Vec<String> {
+            let list: Vec<String> = list.iter().map(|s| s.to_string()).collect();
+            stim_groups(&model, &list)
+                .unwrap()
+                .into_iter()
+                .map(|g| g.name)
+                .collect()
+        };
+        assert_eq!(names(&["thesis"]), ["triceps", "anterior_deltoid"]);
+        assert_eq!(names(&["schearer9"]), names(&[]));
+        assert_eq!(names(&[]).len(), 9);
+        assert_eq!(
+            names(&["thesis", "biceps"]),
+            ["triceps", "anterior_deltoid", "biceps"]
+        );
+        let delt = stim_groups(&model, &["anterior_deltoid".to_string()]).unwrap();
+        assert_eq!(delt[0].elements, ["delt_ant"]);
+        let err = |list: &[&str]| {
+            let list: Vec<String> = list.iter().map(|s| s.to_string()).collect();
+            stim_groups(&model, &list).unwrap_err().to_string()
+        };
+        assert!(err(&["thesis", "triceps"]).contains("`triceps` is named twice"));
+        assert!(err(&["nope"]).contains("`nope`"));
+    }
 
     #[test]
     fn settings_overrides_change_only_what_they_name() {

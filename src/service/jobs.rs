@@ -63,23 +63,6 @@ pub(super) struct Jobs {
     live: Mutex<HashMap<String, Arc<JobLive>>>,
 }
 
-/// Streams before jobs (issue 20): the identification threads run at the lowest
-/// scheduling priority (nice 19), so that a control tick that becomes runnable takes the
-/// core from a GP fit at once instead of queueing behind it for a time slice. Linux
-/// gives each thread its own nice value; elsewhere, or if refused, the thread runs on as
-/// it is.
-fn lower_priority() {
-    #[cfg(target_os = "linux")]
-    // SAFETY: gettid and setpriority take no pointers; they change only this thread's
-    // nice value.
-    unsafe {
-        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
-        if libc::setpriority(libc::PRIO_PROCESS, tid, 19) != 0 {
-            tracing::warn!("could not lower the identification thread's priority");
-        }
-    }
-}
-
 /// How often a running job's progress is saved.
 const PROGRESS_EVERY: Duration = Duration::from_millis(250);
 
@@ -113,7 +96,7 @@ impl Jobs {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads.max(1))
             .thread_name(|i| format!("ident-{i}"))
-            .start_handler(|_| lower_priority())
+            .start_handler(|_| super::priority::lower_priority())
             .build()
             .map_err(|e| ApiError::Internal(format!("identification pool: {e}")))?;
         Ok(Jobs {

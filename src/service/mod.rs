@@ -11,6 +11,7 @@ pub mod engine;
 mod jobs;
 pub mod key_watch;
 mod patients;
+pub mod priority;
 mod reaching;
 mod scheduler;
 mod sessions;

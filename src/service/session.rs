@@ -197,7 +197,10 @@ pub fn spawn(init: ActorInit) -> std::io::Result<mpsc::Sender<Msg>> {
     std::thread::Builder::new()
         .name(format!("session-{}", init.session_id))
         .stack_size(1 << 20)
-        .spawn(move || run_guarded(init, rx))?;
+        .spawn(move || {
+            super::priority::short_slice();
+            run_guarded(init, rx)
+        })?;
     Ok(tx)
 }
 

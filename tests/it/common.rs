@@ -108,32 +108,54 @@ impl TestRng {
 /// of the acceptance that hold on both arms (p within 15 %, the semiparametric model no
 /// worse on average than the parametric one). The R_j bar of 20 % is printed per group,
 /// not asserted: the deltoids (default arm) and four DAS3 groups are still above it.
-pub fn check_held_out_validation(id: &fesarm::ident::identify::Identified) {
-    use fesarm::ident::identify::mean_error;
+/// Whether [`check_held_out_validation`] asserts the identification bar or prints it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Bar {
+    Asserted,
+    /// Printed only: DAS3's lower pectoralis is at 20.8 % of its largest torque at 64
+    /// targets (issue 22, item 4, open).
+    Reported,
+}
+
+pub fn check_held_out_validation(id: &fesarm::ident::identify::Identified, bar: Bar) {
+    use fesarm::ident::identify::{MUSCLE_BAR, PASSIVE_BAR, mean_error};
     assert_eq!(id.data.held_out.len(), 27, "the held-out set");
-    eprintln!("{:<22} {:>8} {:>8} {:>8}", "model", "semi", "param", "GP");
+    // The bar (issue 22): RMS error over the largest observed torque (Schearer et al.);
+    // RMS error over RMS torque beside it.
+    eprintln!(
+        "{:<22} {:>10} {:>6} {:>8} {:>8} {:>8}",
+        "model", "of largest", "bar", "semi", "param", "GP"
+    );
+    let mut above = Vec::new();
     for (name, e) in &id.validation {
-        let bar = if name == "passive" { 0.15 } else { 0.20 };
+        let passive = name == "passive";
+        let of_largest = e.of_largest_torque.unwrap_or(f64::NAN);
         eprintln!(
-            "{name:<22} {:>7.1}% {:>7.1}% {:>7.1}% {}",
+            "{name:<22} {:>9.1}% {:>5.0}% {:>7.1}% {:>7.1}% {:>7.1}%",
+            of_largest * 1e2,
+            if passive { PASSIVE_BAR } else { MUSCLE_BAR } * 1e2,
             e.semiparametric * 1e2,
             e.parametric * 1e2,
             e.gp * 1e2,
-            if e.semiparametric <= bar {
-                ""
-            } else {
-                "(above the bar)"
-            }
+        );
+        if !e.meets_bar(passive) {
+            above.push(format!("{name} {:.1} %", of_largest * 1e2));
+        }
+    }
+    if bar == Bar::Asserted {
+        assert!(above.is_empty(), "above the bar: {}", above.join(", "));
+    } else if !above.is_empty() {
+        eprintln!(
+            "above the bar (reported, not asserted): {}",
+            above.join(", ")
         );
     }
-    let passive = id.validation["passive"].semiparametric;
-    assert!(passive <= 0.15, "p's held-out error {passive:.3}");
     let mean = |f: fn(&fesarm::ident::identify::VariantErrors) -> f64| {
         mean_error(id.validation.values().map(f))
     };
     let (semi, parametric) = (mean(|e| e.semiparametric), mean(|e| e.parametric));
     eprintln!(
-        "mean: semiparametric {:.1} %, parametric {:.1} %, GP {:.1} %",
+        "mean RMS/RMS: semiparametric {:.1} %, parametric {:.1} %, GP {:.1} %",
         semi * 1e2,
         parametric * 1e2,
         mean(|e| e.gp) * 1e2

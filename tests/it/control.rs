@@ -33,7 +33,7 @@ fn identified() -> &'static Identified {
 /// tests share).
 #[test]
 fn held_out_validation_on_the_default_arm() {
-    crate::common::check_held_out_validation(identified());
+    crate::common::check_held_out_validation(identified(), crate::common::Bar::Asserted);
 }
 
 /// The default arm with its thoracohumeral joint split, DAS3-fashion, into one joint per

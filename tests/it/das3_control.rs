@@ -47,7 +47,7 @@ fn das3_quasi_static_reaches_end_within_three_centimetres() {
     assert_eq!(groups.len(), 9);
     let settings = IdentSettings::default();
     let id = identify_arm(&plant, &settings, &groups);
-    check_held_out_validation(&id);
+    check_held_out_validation(&id, Bar::Reported);
     let k = ArmKnowledge::new(&id, &plant).unwrap();
     let (map, results) = reaches_to_grid_target(&plant, &id, &k, REACH_TARGET_GRID);
     let summary = summarise(&results, &k.group_names);

@@ -274,3 +274,22 @@ fn demo_refuses_a_bad_profile() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("profile.json"));
 }
+
+/// An unknown or repeated stimulation group is a usage error naming it, before any work.
+#[test]
+fn demo_refuses_a_bad_stimulation_set_up() {
+    let dir = temp_dir("demo-bad-stim");
+    for (stim, named) in [
+        ("triceps,no_such_muscle", "no_such_muscle"),
+        ("thesis,triceps", "triceps` is named twice"),
+    ] {
+        let out = Command::new(BIN)
+            .args(["demo", "--stim", stim, "--out"])
+            .arg(&*dir)
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "--stim {stim}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(named), "--stim {stim}: {err}");
+    }
+}

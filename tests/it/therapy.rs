@@ -64,7 +64,7 @@ fn stimulation_falls_as_voluntary_capacity_rises() {
                 ..SafetyLimits::default()
             },
             patient: Some(patient),
-            intent: Box::new(HealthyIntent::new(&healthy, &knowledge).expect("same groups")),
+            intent: Box::new(HealthyIntent::new(&healthy).expect("a healthy intent")),
             sensor: Some(Box::new(sensor)),
         };
         let mut lp = TreatmentLoop::new(TreatmentParts {
