@@ -130,6 +130,57 @@ fn rss_kb(pid: u32) -> Option<u64> {
         .ok()
 }
 
+/// CPU time (s, user + system) of process `pid`, or with `threads_named` of its threads
+/// whose names start so; from /proc at the kernel's 100 ticks per second.
+fn cpu_s(pid: u32, threads_named: Option<&str>) -> f64 {
+    let ticks = |stat: &str| -> Option<u64> {
+        // Fields after the parenthesised name: state is field 3, utime 14, stime 15.
+        let rest = stat.rsplit_once(')')?.1;
+        let f: Vec<&str> = rest.split_whitespace().collect();
+        Some(f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?)
+    };
+    let total = match threads_named {
+        None => std::fs::read_to_string(format!("/proc/{pid}/stat"))
+            .ok()
+            .and_then(|s| ticks(&s))
+            .unwrap_or(0),
+        Some(prefix) => std::fs::read_dir(format!("/proc/{pid}/task"))
+            .map(|dir| {
+                dir.flatten()
+                    .filter(|t| {
+                        std::fs::read_to_string(t.path().join("comm"))
+                            .is_ok_and(|c| c.starts_with(prefix))
+                    })
+                    .filter_map(|t| {
+                        std::fs::read_to_string(t.path().join("stat"))
+                            .ok()
+                            .and_then(|s| ticks(&s))
+                    })
+                    .sum()
+            })
+            .unwrap_or(0),
+    };
+    total as f64 / 100.0
+}
+
+/// CPU seconds of the server, its job threads and this generator, for one window.
+#[derive(Clone, Copy)]
+struct CpuTimes {
+    server_s: f64,
+    jobs_s: f64,
+    generator_s: f64,
+}
+
+impl CpuTimes {
+    fn now(server_pid: u32) -> CpuTimes {
+        CpuTimes {
+            server_s: cpu_s(server_pid, None),
+            jobs_s: cpu_s(server_pid, Some("ident-")),
+            generator_s: cpu_s(std::process::id(), None),
+        }
+    }
+}
+
 fn free_addr() -> Result<SocketAddr, CliError> {
     std::net::TcpListener::bind("127.0.0.1:0")
         .and_then(|l| l.local_addr())
@@ -152,7 +203,18 @@ struct StreamStats {
     errors: Vec<String>,
     stalls: u64,
     server_latency_us: Vec<u64>,
+    /// The generator's own lateness (a frame sent after its tick's deadline): a stall
+    /// that follows frames sent late is the generator's, not the server's.
+    send_late_max_us: u64,
+    /// Frames sent more than [`LATE_FRAME_MS`] after their deadline.
+    frames_sent_late: u64,
+    /// Sends that waited more than [`LATE_FRAME_MS`] for room in the stream (the
+    /// server not reading): lateness that is the server's back-pressure.
+    sends_blocked: u64,
 }
+
+/// A frame this late leaves the server without input for most of its stall window.
+const LATE_FRAME_MS: u64 = 100;
 
 pub fn run(args: LoadtestArgs) -> Result<(), CliError> {
     if args.sessions == 0 || args.sessions > 1000 {
@@ -259,10 +321,22 @@ fn run_in(args: &LoadtestArgs, dir: &std::path::Path) -> Result<(), CliError> {
             g("stalls")
         );
         println!(
+            "generator: frames sent > {LATE_FRAME_MS} ms late {} (latest {} ms), sends held back by the server > {LATE_FRAME_MS} ms {}",
+            g("generator_frames_late"),
+            g("generator_late_max_ms"),
+            g("generator_sends_blocked")
+        );
+        println!(
             "server-side update latency µs: p50 {} p99 {} max {}",
             g("server_latency_p50_us"),
             g("server_latency_p99_us"),
             g("server_latency_max_us")
+        );
+        println!(
+            "CPU while streaming (core-s): server {} (its job threads {}), generator {}",
+            g("cpu_server_s"),
+            g("cpu_server_jobs_s"),
+            g("cpu_generator_s")
         );
         println!(
             "store: {} log records dropped (full queue), {} in failed batches",
@@ -367,6 +441,7 @@ async fn drive(
     }
     let frame_len = (args.fs_hz * args.frame_ms / 1000.0).round().max(1.0) as usize;
     let frames = (args.duration_s * 1000.0 / args.frame_ms).round() as u64;
+    let cpu_before = CpuTimes::now(server_pid);
     let peak_rss = Arc::new(std::sync::atomic::AtomicU64::new(0));
     let sampler = {
         let peak = peak_rss.clone();
@@ -416,10 +491,14 @@ async fn drive(
         all.updates += s.updates;
         all.frames += s.frames;
         all.stalls += s.stalls;
+        all.send_late_max_us = all.send_late_max_us.max(s.send_late_max_us);
+        all.frames_sent_late += s.frames_sent_late;
+        all.sends_blocked += s.sends_blocked;
         all.errors.extend(s.errors);
         all.server_latency_us.extend(s.server_latency_us);
     }
     sampler.abort();
+    let cpu_after = CpuTimes::now(server_pid);
     streaming.store(false, std::sync::atomic::Ordering::SeqCst);
     let mut jobs = JobStats::default();
     for t in job_tasks {
@@ -460,12 +539,19 @@ async fn drive(
         "updates_expected": expected,
         "errors": all.errors.len(),
         "stalls": all.stalls,
+        "generator_late_max_ms": all.send_late_max_us as f64 / 1000.0,
+        "generator_frames_late": all.frames_sent_late,
+        "generator_sends_blocked": all.sends_blocked,
         "first_errors": all.errors.iter().take(5).collect::<Vec<_>>(),
         "server_latency_p50_us": percentile(&mut lat, 50.0),
         "server_latency_p99_us": percentile(&mut lat, 99.0),
         "server_latency_max_us": lat.last().copied().unwrap_or(0),
         "log_records_dropped": lost("fesarm_log_records_dropped_total"),
         "log_records_failed": lost("fesarm_log_records_failed_total"),
+        // Where the two cores went while the sessions streamed (core-seconds).
+        "cpu_server_s": cpu_after.server_s - cpu_before.server_s,
+        "cpu_server_jobs_s": cpu_after.jobs_s - cpu_before.jobs_s,
+        "cpu_generator_s": cpu_after.generator_s - cpu_before.generator_s,
         "rss_idle_mb": mb(rss_idle),
         "rss_streaming_mb": mb(rss_streaming),
         "jobs": args.jobs,
@@ -616,8 +702,12 @@ async fn stream_one(
     let sender = tokio::spawn(async move {
         let mut tick = tokio::time::interval(Duration::from_secs_f64(frame_ms / 1000.0));
         let mut pos = 0usize;
+        let (mut late_max_us, mut late_frames, mut blocked) = (0u64, 0u64, 0u64);
         for seq in 1..=frames {
-            tick.tick().await;
+            let deadline = tick.tick().await;
+            let late_us = deadline.elapsed().as_micros() as u64;
+            late_max_us = late_max_us.max(late_us);
+            late_frames += u64::from(late_us > LATE_FRAME_MS * 1000);
             let chans = (0..n)
                 .map(|c| pb::ChannelSamples {
                     samples: (0..frame_len)
@@ -634,13 +724,15 @@ async fn stream_one(
                 pulses: Vec::new(),
                 measured: None,
             };
+            let sent = std::time::Instant::now();
             if tx.send(f).await.is_err() {
-                return seq - 1;
+                return (seq - 1, late_max_us, late_frames, blocked);
             }
+            blocked += u64::from(sent.elapsed().as_millis() as u64 > LATE_FRAME_MS);
         }
         // Hold the stream open briefly so the last updates arrive, then close it.
         tokio::time::sleep(Duration::from_millis(50)).await;
-        frames
+        (frames, late_max_us, late_frames, blocked)
     });
     match client
         .stream_emg(tokio_stream::wrappers::ReceiverStream::new(rx))
@@ -672,6 +764,11 @@ async fn stream_one(
         }
         Err(e) => stats.errors.push(format!("StreamEmg: {e}")),
     }
-    stats.frames = sender.await.unwrap_or(0);
+    (
+        stats.frames,
+        stats.send_late_max_us,
+        stats.frames_sent_late,
+        stats.sends_blocked,
+    ) = sender.await.unwrap_or((0, 0, 0, 0));
     stats
 }

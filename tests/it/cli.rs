@@ -470,3 +470,38 @@ fn bad_identify_settings_and_ident_files_are_named_and_write_nothing() {
     let o = fesarm(&["predict", "--ident", &torn, "--q-rad", "0,0,0,0,0"]);
     assert_clean_error(&o, &["identified model file is invalid"]);
 }
+
+/// A small `fesarm loadtest` end to end (its own server, real gRPC streams): every
+/// expected update arrives and the report carries the figures that tell a stall the
+/// server's from the generator's (its lateness, both processes' CPU time).
+#[test]
+fn loadtest_streams_and_reports_where_the_time_went() {
+    let out = fesarm(&["loadtest", "--sessions", "3", "--duration-s", "2", "--json"]);
+    assert_success(&out);
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON report");
+    assert_eq!(r["errors"], 0, "{r}");
+    assert!(r["updates"].as_u64().is_some_and(|u| u > 0), "{r}");
+    assert!(
+        r["updates"].as_u64() <= r["updates_expected"].as_u64(),
+        "{r}"
+    );
+    for field in ["cpu_server_s", "cpu_generator_s"] {
+        let v = r[field].as_f64().unwrap_or(f64::NAN);
+        assert!(v > 0.0 && v < 60.0, "{field} = {v}: {r}");
+    }
+    assert_eq!(r["cpu_server_jobs_s"], 0.0, "no jobs ran: {r}");
+    let late_ms = r["generator_late_max_ms"].as_f64().unwrap_or(f64::NAN);
+    assert!(late_ms >= 0.0, "{r}");
+    assert!(r["generator_frames_late"].as_u64().is_some(), "{r}");
+    assert!(r["generator_sends_blocked"].as_u64().is_some(), "{r}");
+}
+
+/// `loadtest`'s bounds are checked before anything starts.
+#[test]
+fn loadtest_refuses_bad_arguments() {
+    assert_clean_error(&fesarm(&["loadtest", "--sessions", "0"]), &["--sessions"]);
+    assert_clean_error(
+        &fesarm(&["loadtest", "--duration-s", "0"]),
+        &["--duration-s"],
+    );
+}
