@@ -534,16 +534,8 @@ impl FirstSession {
         let target_index = if grid_target.feasible {
             settings.target_index()
         } else {
-            let (feasible, set) = map.feasible_set().map_err(|_| {
-                invalid(
-                    "target_grid",
-                    format!(
-                        "the first session's map holds no point; the target {:?}: {}",
-                        grid_target.wrist_m,
-                        grid_target.reason.as_deref().unwrap_or("not feasible")
-                    ),
-                )
-            })?;
+            // At least starts + 1 points are held (above), so the set is not empty.
+            let (feasible, set) = map.feasible_set()?;
             feasible[set.nearest(grid_target.wrist_m)?.0]
         };
         let target = &map.points[target_index];

@@ -103,20 +103,20 @@ impl TestRng {
     }
 }
 
-/// Issue 3's held-out validation of an identification on the full protocol (64 training
-/// and 27 held-out targets): prints the three variants side by side and checks the parts
-/// of the acceptance that hold on both arms (p within 15 %, the semiparametric model no
-/// worse on average than the parametric one). The R_j bar of 20 % is printed per group,
-/// not asserted: the deltoids (default arm) and four DAS3 groups are still above it.
-/// Whether [`check_held_out_validation`] asserts the identification bar or prints it.
+/// Whether [`check_held_out_validation`] asserts every model's bar or only p's.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Bar {
     Asserted,
-    /// Printed only: DAS3's lower pectoralis is at 20.8 % of its largest torque at 64
-    /// targets (issue 22, item 4, open).
+    /// p's bar asserted, the R_j bars printed only: DAS3's lower pectoralis is at 20.8 %
+    /// of its largest torque at 64 targets (issue 22, item 4, open).
     Reported,
 }
 
+/// The held-out validation of an identification on the full protocol (64 training and
+/// 27 held-out targets): prints the three variants side by side with the bar's measure
+/// (RMS error over the largest observed torque; issue 22), asserts p ≤ 15 % on every arm
+/// and, with [`Bar::Asserted`], every R_j ≤ 20 %; and the semiparametric model no worse
+/// on average than the parametric one.
 pub fn check_held_out_validation(id: &fesarm::ident::identify::Identified, bar: Bar) {
     use fesarm::ident::identify::{MUSCLE_BAR, PASSIVE_BAR, mean_error};
     assert_eq!(id.data.held_out.len(), 27, "the held-out set");
@@ -142,6 +142,12 @@ pub fn check_held_out_validation(id: &fesarm::ident::identify::Identified, bar: 
             above.push(format!("{name} {:.1} %", of_largest * 1e2));
         }
     }
+    let passive = &id.validation["passive"];
+    assert!(
+        passive.meets_bar(true),
+        "p above its bar: {:?}",
+        passive.of_largest_torque
+    );
     if bar == Bar::Asserted {
         assert!(above.is_empty(), "above the bar: {}", above.join(", "));
     } else if !above.is_empty() {
