@@ -357,6 +357,9 @@ fn run_in(args: &LoadtestArgs, dir: &std::path::Path) -> Result<(), CliError> {
                 g("jobs_succeeded"),
                 g("job_durations_s")
             );
+            if let Some(f) = report["job_failures"].as_array().filter(|a| !a.is_empty()) {
+                println!("job runners stopped early: {f:?}");
+            }
         }
         if let Some(e) = report["first_errors"].as_array().filter(|a| !a.is_empty()) {
             println!("first errors: {e:?}");
@@ -503,15 +506,18 @@ async fn drive(
     let mut jobs = JobStats::default();
     for t in job_tasks {
         match t.await {
-            Ok(Ok(s)) => {
+            Ok(s) => {
                 jobs.started += s.started;
                 jobs.succeeded += s.succeeded;
                 jobs.durations_s.extend(s.durations_s);
+                jobs.failures.extend(s.failures);
             }
-            Ok(Err(e)) => all.errors.push(format!("identification jobs: {e}")),
-            Err(e) => all.errors.push(format!("identification jobs: {e}")),
+            Err(e) => jobs.failures.push(format!("job runner: {e}")),
         }
     }
+    // A runner's failure is an error of the run too (it also stands in `job_failures`,
+    // where the first five errors of the streams cannot hide it).
+    all.errors.extend(jobs.failures.iter().cloned());
     let rss_streaming = peak_rss.load(std::sync::atomic::Ordering::Relaxed);
     // Records the store lost: dropped by a full queue, or in a batch that failed.
     let metrics = {
@@ -559,6 +565,7 @@ async fn drive(
         "jobs_started": jobs.started,
         "jobs_succeeded": jobs.succeeded,
         "job_durations_s": jobs.durations_s,
+        "job_failures": jobs.failures,
         "mb_per_session": if args.sessions > 1 { ((mb(rss_streaming.saturating_sub(rss_idle)) / (args.sessions - 1) as f64) * 100.0).round() / 100.0 } else { 0.0 },
     }))
 }
@@ -568,22 +575,41 @@ struct JobStats {
     started: usize,
     succeeded: usize,
     durations_s: Vec<f64>,
+    /// Why a runner stopped before the streams ended; its counts up to then still count.
+    failures: Vec<String>,
 }
 
 /// One job runner of `--jobs`: while the sessions stream, a new patient's first
 /// identification after another (a full protocol each time); the one running when the
-/// streams end is waited for, so that its duration is measured beside the load.
+/// streams end is waited for, so that its duration is measured beside the load. A failed
+/// request ends the runner with what it had counted and the failure beside it (a 300-
+/// session run once printed "0 started" for a job that had run: a failed status poll
+/// had dropped the counts).
 async fn run_jobs(
     http: SocketAddr,
     key: &str,
     runner: usize,
     targets: usize,
     streaming: &std::sync::atomic::AtomicBool,
-) -> Result<JobStats, CliError> {
+) -> JobStats {
+    let mut stats = JobStats::default();
+    if let Err(e) = run_jobs_counting(http, key, runner, targets, streaming, &mut stats).await {
+        stats.failures.push(format!("job runner {runner}: {e}"));
+    }
+    stats
+}
+
+async fn run_jobs_counting(
+    http: SocketAddr,
+    key: &str,
+    runner: usize,
+    targets: usize,
+    streaming: &std::sync::atomic::AtomicBool,
+    stats: &mut JobStats,
+) -> Result<(), CliError> {
     let call = |method: &'static str, path: String, body: serde_json::Value| {
         call_http(http, key, method, path, body)
     };
-    let mut stats = JobStats::default();
     while streaming.load(std::sync::atomic::Ordering::SeqCst) {
         let name = format!("job-{runner}-{}", stats.started);
         let (s, p) = call(
@@ -630,7 +656,7 @@ async fn run_jobs(
         )
         .await?;
     }
-    Ok(stats)
+    Ok(())
 }
 
 fn fs_per_update(fs_hz: f64) -> f64 {
