@@ -593,70 +593,63 @@ async fn run_jobs(
     streaming: &std::sync::atomic::AtomicBool,
 ) -> JobStats {
     let mut stats = JobStats::default();
-    if let Err(e) = run_jobs_counting(http, key, runner, targets, streaming, &mut stats).await {
-        stats.failures.push(format!("job runner {runner}: {e}"));
-    }
-    stats
-}
-
-async fn run_jobs_counting(
-    http: SocketAddr,
-    key: &str,
-    runner: usize,
-    targets: usize,
-    streaming: &std::sync::atomic::AtomicBool,
-    stats: &mut JobStats,
-) -> Result<(), CliError> {
     let call = |method: &'static str, path: String, body: serde_json::Value| {
         call_http(http, key, method, path, body)
     };
-    while streaming.load(std::sync::atomic::Ordering::SeqCst) {
-        let name = format!("job-{runner}-{}", stats.started);
-        let (s, p) = call(
-            "POST",
-            "/v1/patients".into(),
-            serde_json::json!({"name": name}),
-        )
-        .await?;
-        if s != 200 {
-            return Err(CliError::Usage(format!(
-                "creating a job's patient: {s} {p}"
-            )));
+    let ended: Result<(), CliError> = async {
+        while streaming.load(std::sync::atomic::Ordering::SeqCst) {
+            let name = format!("job-{runner}-{}", stats.started);
+            let (s, p) = call(
+                "POST",
+                "/v1/patients".into(),
+                serde_json::json!({"name": name}),
+            )
+            .await?;
+            if s != 200 {
+                return Err(CliError::Usage(format!(
+                    "creating a job's patient: {s} {p}"
+                )));
+            }
+            let pid = p["id"].as_str().unwrap_or_default().to_string();
+            let t0 = Instant::now();
+            let (s, session) = call(
+                "POST",
+                format!("/v1/patients/{pid}/sessions"),
+                serde_json::json!({"identification": {"targets": targets, "held_out_per_axis": 2}}),
+            )
+            .await?;
+            if s != 200 {
+                return Err(CliError::Usage(format!(
+                    "opening a job's session: {s} {session}"
+                )));
+            }
+            stats.started += 1;
+            let job = session["identification_job_id"]
+                .as_str()
+                .unwrap_or_default()
+                .to_string();
+            let status = job_end(http, key, &job).await?;
+            if status == "succeeded" {
+                stats.succeeded += 1;
+                stats
+                    .durations_s
+                    .push((t0.elapsed().as_secs_f64() * 10.0).round() / 10.0);
+            }
+            let sid = session["id"].as_str().unwrap_or_default();
+            call(
+                "POST",
+                format!("/v1/sessions/{sid}/close"),
+                serde_json::json!({}),
+            )
+            .await?;
         }
-        let pid = p["id"].as_str().unwrap_or_default().to_string();
-        let t0 = Instant::now();
-        let (s, session) = call(
-            "POST",
-            format!("/v1/patients/{pid}/sessions"),
-            serde_json::json!({"identification": {"targets": targets, "held_out_per_axis": 2}}),
-        )
-        .await?;
-        if s != 200 {
-            return Err(CliError::Usage(format!(
-                "opening a job's session: {s} {session}"
-            )));
-        }
-        stats.started += 1;
-        let job = session["identification_job_id"]
-            .as_str()
-            .unwrap_or_default()
-            .to_string();
-        let status = job_end(http, key, &job).await?;
-        if status == "succeeded" {
-            stats.succeeded += 1;
-            stats
-                .durations_s
-                .push((t0.elapsed().as_secs_f64() * 10.0).round() / 10.0);
-        }
-        let sid = session["id"].as_str().unwrap_or_default();
-        call(
-            "POST",
-            format!("/v1/sessions/{sid}/close"),
-            serde_json::json!({}),
-        )
-        .await?;
+        Ok(())
     }
-    Ok(())
+    .await;
+    if let Err(e) = ended {
+        stats.failures.push(format!("job runner {runner}: {e}"));
+    }
+    stats
 }
 
 fn fs_per_update(fs_hz: f64) -> f64 {

@@ -9,6 +9,7 @@ pub mod auth;
 mod clinics;
 pub mod engine;
 mod jobs;
+pub mod key_lookups;
 pub mod key_watch;
 mod patients;
 pub mod priority;
@@ -263,6 +264,7 @@ pub struct Service {
     open_gate: tokio::sync::Mutex<()>,
     auth_audit_gate: RateGate,
     key_watches: key_watch::KeyWatches,
+    key_lookups: key_lookups::KeyLookups,
     shutdown: tokio::sync::watch::Sender<bool>,
     draining: AtomicBool,
 }
@@ -461,6 +463,7 @@ impl Service {
             open_gate: tokio::sync::Mutex::new(()),
             auth_audit_gate: RateGate::new(AUTH_FAILURES_AUDITED_PER_S),
             key_watches: key_watch::KeyWatches::default(),
+            key_lookups: key_lookups::KeyLookups::default(),
             store,
             metrics: Arc::new(metrics::Metrics::default()),
             sessions: Mutex::new(HashMap::new()),
@@ -604,7 +607,11 @@ impl Service {
             ));
         };
         let key = key.trim();
-        let row = match self.store.key_by_hash(&auth::key_hash(key)).await? {
+        let found = self
+            .key_lookups
+            .lookup(&self.store, &auth::key_hash(key))
+            .await?;
+        let row = match found {
             Some(found) if found.in_force => found.key,
             found => {
                 let why = match &found {

@@ -1,7 +1,8 @@
 //! Issue 21 acceptance, key lifecycle, on a real server on loopback (REST through reqwest,
 //! gRPC through the generated client, the CLI through the real binary, a real SQLite
 //! file): a revoked key, an expired key and a closed session's device key get 401 from
-//! their next request on, over REST and gRPC; revocation is audited once.
+//! their next request on, over REST and gRPC, also after a burst of requests that shared
+//! their key lookups; revocation is audited once.
 
 use crate::service_common::*;
 use fesarm::api::grpc::pb;
@@ -49,6 +50,18 @@ async fn revoked_expired_and_closed_session_keys_get_401_from_the_next_request()
     let clinician = admin.with_key(&key);
     assert_eq!(clinician.get("/v1/patients").await.0, 200);
     assert_eq!(grpc_code(&grpc, &key).await, tonic::Code::NotFound);
+    // A burst with the one key (a device opening its streams) shares the lookups in
+    // flight: every request is answered, and nothing of them outlives the burst (the
+    // revocation below holds from the next request on).
+    let burst: Vec<_> = (0..64)
+        .map(|_| {
+            let c = clinician.clone();
+            tokio::spawn(async move { c.get("/v1/patients").await.0 })
+        })
+        .collect();
+    for request in burst {
+        assert_eq!(request.await.unwrap(), 200);
+    }
 
     // Another clinic's admin cannot revoke it (not found), and it still works.
     let revoke = format!("/v1/keys/{key_id}/revoke");
