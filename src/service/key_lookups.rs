@@ -11,7 +11,7 @@
 //! on, whoever made it (the REST API or `fesarm admin revoke-key` on the file): only a
 //! request that arrived while a lookup begun before the revocation was still running
 //! shares its answer, and such a request was concurrent with the revocation. A failed
-//! lookup is not shared: each waiter then asks the store itself.
+//! lookup is logged and not shared: each waiter then asks the store itself.
 
 use crate::store::{KeyLookup, Store, StoreError};
 use std::collections::HashMap;
@@ -42,7 +42,13 @@ impl KeyLookups {
             .clone();
         let shared = flight
             .get_or_init(|| async {
-                let found = store.key_by_hash(key_sha256).await.ok();
+                let found = match store.key_by_hash(key_sha256).await {
+                    Ok(found) => Some(found),
+                    Err(e) => {
+                        tracing::warn!(error = %e, "a key lookup failed; its waiters ask again");
+                        None
+                    }
+                };
                 // Ended: later requests start their own lookup.
                 let mut in_flight = self.lock();
                 if in_flight
