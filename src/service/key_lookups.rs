@@ -49,14 +49,10 @@ impl KeyLookups {
                         None
                     }
                 };
-                // Ended: later requests start their own lookup.
-                let mut in_flight = self.lock();
-                if in_flight
-                    .get(key_sha256)
-                    .is_some_and(|f| Arc::ptr_eq(f, &flight))
-                {
-                    in_flight.remove(key_sha256);
-                }
+                // Ended: later requests start their own lookup. The entry is this flight's:
+                // another is only inserted once this one is removed, and a waiter that takes
+                // over a cancelled lookup runs it on the same cell.
+                self.lock().remove(key_sha256);
                 found
             })
             .await;

@@ -9,7 +9,7 @@ pub mod auth;
 mod clinics;
 pub mod engine;
 mod jobs;
-pub mod key_lookups;
+mod key_lookups;
 pub mod key_watch;
 mod patients;
 pub mod priority;
