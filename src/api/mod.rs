@@ -47,6 +47,14 @@ const GRPC_KEEPALIVE_INTERVAL: std::time::Duration = std::time::Duration::from_s
 const GRPC_KEEPALIVE_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(3);
 /// HTTP/2 streams at once on one connection: a device needs one, a dashboard a few.
 const GRPC_MAX_CONCURRENT_STREAMS: u32 = 32;
+/// Bytes a stream (a connection) may have in flight toward the server: about 1 s of the
+/// largest default stream (8 channels × 2 kHz of f32 is 64 kB/s). hyper's default, 1 MiB
+/// each, let an overloaded server buffer 15 s of every device's EMG unseen (at 300
+/// sessions, 0.9 MB per session and 16 s of backlog while the server-side latency, taken
+/// from a frame's decoding on, looked fine); a full window holds the device back instead,
+/// which it sees and the load test counts.
+const GRPC_STREAM_WINDOW_BYTES: u32 = 64 * 1024;
+const GRPC_CONNECTION_WINDOW_BYTES: u32 = 256 * 1024;
 
 /// Open the store, start the service and bind both servers.
 pub async fn start(cfg: ServeConfig) -> Result<Running, String> {
@@ -98,6 +106,8 @@ pub async fn start(cfg: ServeConfig) -> Result<Running, String> {
             .http2_keepalive_interval(Some(GRPC_KEEPALIVE_INTERVAL))
             .http2_keepalive_timeout(Some(GRPC_KEEPALIVE_TIMEOUT))
             .max_concurrent_streams(GRPC_MAX_CONCURRENT_STREAMS)
+            .initial_stream_window_size(GRPC_STREAM_WINDOW_BYTES)
+            .initial_connection_window_size(GRPC_CONNECTION_WINDOW_BYTES)
             .add_service(health_service)
             .add_service(reflection_v1)
             .add_service(reflection_v1alpha)

@@ -18,6 +18,11 @@ pub enum BenchCommand {
         /// Timed steps (at least 2000).
         #[arg(long, default_value_t = 5000)]
         steps: usize,
+        /// Steps one linearisation of the skeleton serves (a W-method, as the treatment
+        /// loop steps); above 1, the every-step Rosenbrock step is timed beside it on
+        /// the same excitation, with the largest wrist deviation between the two.
+        #[arg(long, default_value_t = 1)]
+        jacobian_reuse: usize,
         #[arg(long)]
         json: bool,
     },
@@ -65,8 +70,9 @@ pub fn run(cmd: BenchCommand) -> Result<(), CliError> {
             model,
             h_s,
             steps,
+            jacobian_reuse,
             json,
-        } => step(&model, h_s, steps, json),
+        } => step(&model, h_s, steps, jacobian_reuse, json),
         BenchCommand::Ident {
             model,
             targets,
@@ -141,7 +147,9 @@ fn control(model: &str, ident: &std::path::Path, json: bool) -> Result<(), CliEr
     }
     let update_us = median(&mut per_update);
     let base_us = median(&mut base);
-    let tick = treatment_tick(&plant, &id, &k)?;
+    use crate::control::Linearization;
+    let tick = treatment_tick(&plant, &id, &k, Linearization::OncePerUpdate)?;
+    let every = treatment_tick(&plant, &id, &k, Linearization::EveryStep)?;
     report(
         json,
         serde_json::json!({
@@ -152,17 +160,21 @@ fn control(model: &str, ident: &std::path::Path, json: bool) -> Result<(), CliEr
             "loop_update_p99_us": tick.p99_us,
             "loop_updates_timed": tick.updates,
             "loop_ratio_to_controller_update": tick.median_us / update_us,
+            "loop_every_step_linearization_median_us": every.median_us,
+            "loop_ratio_to_every_step_linearization": tick.median_us / every.median_us,
         }),
         format!(
             "static controller update ({m} groups): {update_us:.1} µs median over {} postures; clamped normal-equations baseline {base_us:.1} µs ({:.2}×)\n\
-             the treatment loop's whole update (a session's engine: {} EMG channels of 1/30 s in, the controller, the EMG layer, {m} commands through recruitment and the safety limiter, 1/30 s of the simulated patient): {:.1} µs median, p99 {:.1} µs over {} updates ({:.2}× the controller update alone)",
+             the treatment loop's whole update (a session's engine: {} EMG channels of 1/30 s in, the controller, the EMG layer, {m} commands through recruitment and the safety limiter, 1/30 s of the simulated patient, the skeleton linearised once per update): {:.1} µs median, p99 {:.1} µs over {} updates ({:.2}× the controller update alone); linearised at every step as DAS3 does: {:.1} µs ({:.2}×)",
             cases.len(),
             update_us / base_us,
             tick.channels,
             tick.median_us,
             tick.p99_us,
             tick.updates,
-            tick.median_us / update_us
+            tick.median_us / update_us,
+            every.median_us,
+            tick.median_us / every.median_us
         ),
     );
     Ok(())
@@ -185,6 +197,7 @@ fn treatment_tick(
     plant: &crate::sim::Plant,
     id: &crate::ident::identify::Identified,
     k: &crate::control::ArmKnowledge,
+    linearization: crate::control::Linearization,
 ) -> Result<TickTiming, CliError> {
     use crate::control::assist::AssistSettings;
     use crate::emg::{EmgSynthesizer, ProcessorConfig};
@@ -205,6 +218,7 @@ fn treatment_tick(
         controller: crate::control::ControllerSettings::default(),
         update_hz,
         h_s: 0.003,
+        linearization,
         aux_steps: 100,
         goal_wrist_m: None,
         assist: AssistSettings::default(),
@@ -297,7 +311,13 @@ fn excitation(k: usize, h_s: f64, u: &mut [f64]) {
     }
 }
 
-fn step(model: &str, h_s: f64, steps: usize, json: bool) -> Result<(), CliError> {
+fn step(
+    model: &str,
+    h_s: f64,
+    steps: usize,
+    jacobian_reuse: usize,
+    json: bool,
+) -> Result<(), CliError> {
     if steps < 2000 {
         return Err(CliError::Usage(format!(
             "--steps {steps}: at least 2000 are timed"
@@ -307,14 +327,44 @@ fn step(model: &str, h_s: f64, steps: usize, json: bool) -> Result<(), CliError>
     let x0 = plant.passive_equilibrium(None)?.x;
     let loads = Loads::default();
     let mut u = vec![0.0; plant.nmus()];
-    let mut stepper = Stepper::new(&plant, x0.clone(), h_s)?;
-    let mut times = Vec::with_capacity(steps);
+    let mut stepper = Stepper::new(&plant, x0.clone(), h_s)?.with_jacobian_reuse(jacobian_reuse);
+    // With reuse, the every-step stepper runs in lockstep on the same excitation, and
+    // both are checked against an every-step reference at h/10 (untimed).
+    const FINE: usize = 10;
+    let mut every = (jacobian_reuse > 1)
+        .then(|| {
+            Ok::<_, crate::sim::SimError>((
+                Stepper::new(&plant, x0.clone(), h_s)?,
+                Stepper::new(&plant, x0.clone(), h_s / FINE as f64)?,
+            ))
+        })
+        .transpose()?;
+    let (mut times, mut every_times) = (Vec::with_capacity(steps), Vec::new());
+    let n = plant.ndof();
+    // Largest wrist distance from the reference (mm): with reuse, every step.
+    let mut deviation_mm = [0.0_f64; 2];
     for k in 0..steps {
         excitation(k, h_s, &mut u);
         let t0 = Instant::now();
         stepper.step(&plant, &u, &loads)?;
         times.push(t0.elapsed().as_secs_f64() * 1e6);
+        if let Some((e, fine)) = every.as_mut() {
+            let t0 = Instant::now();
+            e.step(&plant, &u, &loads)?;
+            every_times.push(t0.elapsed().as_secs_f64() * 1e6);
+            for sub in 0..FINE {
+                excitation(k * FINE + sub, h_s / FINE as f64, &mut u);
+                fine.step(&plant, &u, &loads)?;
+            }
+            let w = plant.wrist_position(&fine.x[..n]);
+            for (d, x) in deviation_mm.iter_mut().zip([&stepper.x, &e.x]) {
+                let v = plant.wrist_position(&x[..n]);
+                let dist = (0..3).map(|i| (v[i] - w[i]).powi(2)).sum::<f64>().sqrt();
+                *d = d.max(dist * 1e3);
+            }
+        }
     }
+    let every_us = (!every_times.is_empty()).then(|| median(&mut every_times));
     let median_us = median(&mut times);
     let p90_us = times[(times.len() * 9) / 10];
     let peak_mb = peak_rss_mb();
@@ -342,6 +392,12 @@ fn step(model: &str, h_s: f64, steps: usize, json: bool) -> Result<(), CliError>
             "p90_us": p90_us,
             "dense_baseline_median_us": dense_us,
             "speedup_vs_dense": dense_us / median_us,
+            "jacobian_reuse": jacobian_reuse,
+            "every_step_median_us": every_us,
+            "speedup_vs_every_step": every_us.map(|e| e / median_us),
+            "reference_h_s": every_us.map(|_| h_s / FINE as f64),
+            "wrist_deviation_from_reference_mm": every_us.map(|_| deviation_mm[0]),
+            "every_step_wrist_deviation_from_reference_mm": every_us.map(|_| deviation_mm[1]),
             "realtime_factor": realtime,
             "peak_rss_mb": peak_mb,
         });
@@ -358,6 +414,18 @@ fn step(model: &str, h_s: f64, steps: usize, json: bool) -> Result<(), CliError>
             "dense-LU baseline {dense_us:.2} µs/step: {:.1}× faster",
             dense_us / median_us
         );
+        if let Some(e) = every_us {
+            println!(
+                "one linearisation per {jacobian_reuse} steps; the every-step baseline \
+                 {e:.2} µs/step: {:.2}× faster",
+                e / median_us
+            );
+            println!(
+                "largest wrist distance from an every-step run at h/{FINE}: {:.2} mm \
+                 ({:.2} mm every step)",
+                deviation_mm[0], deviation_mm[1]
+            );
+        }
         if let Some(mb) = peak_mb {
             println!("peak RSS {mb:.1} MB");
         }

@@ -716,6 +716,15 @@ async fn stream_one(
             return stats;
         }
     }
+    // Per channel, the second and a frame more, so that every frame is one slice (300
+    // generators share the server's two cores).
+    let looped: Vec<Vec<f32>> = (0..n)
+        .map(|c| {
+            (0..second + frame_len)
+                .map(|i| emg[(i % second) * n + c] as f32)
+                .collect()
+        })
+        .collect();
     let (tx, rx) = tokio::sync::mpsc::channel::<pb::EmgFrame>(8);
     let sid_s = sid.to_string();
     let sender = tokio::spawn(async move {
@@ -727,11 +736,10 @@ async fn stream_one(
             let late_us = deadline.elapsed().as_micros() as u64;
             late_max_us = late_max_us.max(late_us);
             late_frames += u64::from(late_us > LATE_FRAME_MS * 1000);
-            let chans = (0..n)
+            let chans = looped
+                .iter()
                 .map(|c| pb::ChannelSamples {
-                    samples: (0..frame_len)
-                        .map(|i| emg[((pos + i) % second) * n + c] as f32)
-                        .collect(),
+                    samples: c[pos..pos + frame_len].to_vec(),
                 })
                 .collect();
             pos = (pos + frame_len) % second;

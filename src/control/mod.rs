@@ -35,7 +35,8 @@ pub use solver::{
     BoundStatus, ExcitationSolution, ExcitationSolver, SolverError, solve_excitations,
 };
 pub use statics::{
-    ArmKnowledge, ControlError, ControllerSettings, Goal, LoopSettings, StaticController,
+    ArmKnowledge, ControlError, ControllerSettings, Goal, Linearization, LoopSettings,
+    StaticController,
 };
 pub use treatment::{
     PatientSide, Stimulation, Tick, TreatmentError, TreatmentLoop, TreatmentParts,

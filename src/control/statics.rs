@@ -554,6 +554,22 @@ pub struct LoopSettings {
     /// Gains of that force, a PI toward the first goal (Table 5.2's 2000 and 100).
     pub aux_kp_n_per_m: f64,
     pub aux_ki_n_per_ms: f64,
+    /// When the plant's steps take the skeleton's Jacobians anew.
+    #[serde(default)]
+    pub linearization: Linearization,
+}
+
+/// When a loop's plant steps re-linearise the skeleton (`sim::stepper`'s W-method).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Linearization {
+    /// Every step: DAS3's Rosenbrock step.
+    EveryStep,
+    /// At each stimulation update, where the excitation jumps, and then for the update
+    /// period's steps (11 at 3 ms and 30 Hz). Measured on the default arm: 6.3 against
+    /// 11.6 µs per step (`fesarm bench step --h-s 0.003 --jacobian-reuse 11`).
+    #[default]
+    OncePerUpdate,
 }
 
 impl Default for LoopSettings {
@@ -564,11 +580,20 @@ impl Default for LoopSettings {
             aux_steps: 100,
             aux_kp_n_per_m: 2000.0,
             aux_ki_n_per_ms: 100.0,
+            linearization: Linearization::default(),
         }
     }
 }
 
 impl LoopSettings {
+    /// Steps one linearisation serves (validated settings: update_hz ≤ 1/h_s).
+    pub fn jacobian_reuse_steps(&self) -> usize {
+        match self.linearization {
+            Linearization::EveryStep => 1,
+            Linearization::OncePerUpdate => (1.0 / (self.update_hz * self.h_s)).ceil() as usize,
+        }
+    }
+
     pub fn validate(&self) -> Result<(), ControlError> {
         if !(self.h_s > 0.0 && self.h_s <= 0.01) {
             return Err(invalid(

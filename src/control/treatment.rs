@@ -530,7 +530,8 @@ impl<'a> TreatmentLoop<'a> {
             None => None,
         };
         let stepper = Stepper::new(plant, x0, loop_settings.h_s)
-            .map_err(|e| bad("state.x", e.to_string()))?;
+            .map_err(|e| bad("state.x", e.to_string()))?
+            .with_jacobian_reuse(loop_settings.jacobian_reuse_steps());
         let n = plant.nmus();
         let aux_pi = WristPi::new(loop_settings.aux_kp_n_per_m, loop_settings.aux_ki_n_per_ms);
         let s = LoopState {
@@ -644,7 +645,8 @@ impl<'a> TreatmentLoop<'a> {
         check_q_rad(self.plant, q_rad)?;
         let x = self.plant.state_at(q_rad, true);
         self.s.stepper = Stepper::new(self.plant, x, self.s.settings.h_s)
-            .map_err(|e| bad("q_rad", e.to_string()))?;
+            .map_err(|e| bad("q_rad", e.to_string()))?
+            .with_jacobian_reuse(self.s.settings.jacobian_reuse_steps());
         self.s.aux_left = self.s.settings.aux_steps;
         self.s.aux_goal_m = self.plant.wrist_position(q_rad);
         self.s.aux_pi = WristPi::new(
@@ -969,6 +971,8 @@ impl<'a> TreatmentLoop<'a> {
         self.check_fault()?;
         let t_end = self.s.scheduled_s.unwrap_or(self.s.t_s) + self.period_s();
         let h = self.s.settings.h_s;
+        // The excitation has just changed: the period's steps share a new linearisation.
+        self.s.stepper.expire_jacobians();
         // Half a step of slack, so that a period of a whole number of steps is kept
         // exactly despite round-off in t.
         while self.s.t_s + 0.5 * h < t_end {

@@ -22,7 +22,7 @@ use crate::control::treatment::{
     EmgFrontEnd, EmgIntent, LoopState, Measured, PatientSide, Stimulation, TreatmentError,
     TreatmentLoop, TreatmentParts,
 };
-use crate::control::{ArmKnowledge, ControllerSettings, Goal, LoopSettings};
+use crate::control::{ArmKnowledge, ControllerSettings, Goal, Linearization, LoopSettings};
 use crate::emg::{MvcCalibration, ProcessorConfig, Pulse};
 use crate::ident::config::config_angles;
 use crate::ident::identify::Identified;
@@ -139,6 +139,8 @@ pub struct EngineSpec {
     pub update_hz: f64,
     /// Simulator step (s).
     pub h_s: f64,
+    /// When the simulator's steps re-linearise the skeleton.
+    pub linearization: Linearization,
     /// Steps with the auxiliary stabilising hand force after a start at the goal (§6.1).
     pub aux_steps: usize,
     /// Wrist goal asked for at session open (m); `None`: the identification posture
@@ -509,6 +511,7 @@ impl<'a> Engine<'a> {
                 h_s: spec.h_s,
                 update_hz: spec.update_hz,
                 aux_steps: spec.aux_steps,
+                linearization: spec.linearization,
                 ..LoopSettings::default()
             },
             controller: spec.controller.clone(),

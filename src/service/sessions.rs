@@ -34,6 +34,7 @@ impl Service {
             controller: crate::control::ControllerSettings::default(),
             update_hz: cfg.update_hz,
             h_s: cfg.h_s,
+            linearization: crate::control::Linearization::default(),
             aux_steps: 100,
             goal_wrist_m: cfg.goal_wrist_m,
             assist: AssistSettings {

@@ -49,6 +49,13 @@ pub struct Jacobians {
     pub df4_du: Vec<f64>,
     paths: PathScratch,
     skeleton: SkeletonScratch,
+    /// ∂f₂/∂q without the passive joint moments and the muscles' ∂F/∂L terms, which
+    /// change fast (a joint limit, a tendon going taut) and are cheap: what a W-method
+    /// step keeps.
+    f2_q_kept: DMatrix<f64>,
+    /// The f64 skeleton pass of [`Plant::refresh`].
+    skeleton_f64: MbScratch<f64>,
+    forces_f64: Vec<f64>,
 }
 
 /// Reusable dual-number buffers for the skeleton pass, kept between evaluations so the
@@ -91,6 +98,9 @@ impl Jacobians {
             df4_du: vec![0.0; m],
             paths: PathScratch::default(),
             skeleton: SkeletonScratch::default(),
+            f2_q_kept: DMatrix::zeros(n, n),
+            skeleton_f64: MbScratch::new(),
+            forces_f64: vec![0.0; n],
         }
     }
 
@@ -175,7 +185,7 @@ fn skeleton_linearized<const N: usize>(
     for (i, o) in out.iter().enumerate() {
         jac.f[n + i] = o.re;
         for j in 0..n {
-            jac.f2_q[(i, j)] = o.eps[j];
+            jac.f2_q_kept[(i, j)] = o.eps[j];
             jac.f2_qd[(i, j)] = o.eps[n + j];
         }
     }
@@ -288,39 +298,11 @@ impl Plant {
         f
     }
 
-    /// The residual and all Jacobians at (x, ẋ, u), written into `jac`.
-    pub fn linearize(
-        &self,
-        x: &[f64],
-        xdot: &[f64],
-        u: &[f64],
-        loads: &Loads,
-        jac: &mut Jacobians,
-    ) {
+    /// f₃, f₄, the lengths and ∂L/∂q, and every element's partials at (x, ẋ, u).
+    fn muscle_rows(&self, x: &[f64], xdot: &[f64], u: &[f64], jac: &mut Jacobians) {
         let (n, m) = (self.ndof(), self.nmus());
-        if jac.n != n || jac.m != m {
-            *jac = Jacobians::new(self); // built for another plant
-        }
         let l = self.layout();
-        let (q, qd, qdd) = (&x[l.q()], &x[l.qdot()], &xdot[l.qdot()]);
-        // One dual direction per q and per q̇ (N = 2n), up to MAX_DOFS = 12.
-        match n {
-            0..=2 => skeleton_linearized::<4>(self, q, qd, qdd, loads, jac),
-            3..=4 => skeleton_linearized::<8>(self, q, qd, qdd, loads, jac),
-            5 => skeleton_linearized::<10>(self, q, qd, qdd, loads, jac),
-            6 => skeleton_linearized::<12>(self, q, qd, qdd, loads, jac),
-            7..=8 => skeleton_linearized::<16>(self, q, qd, qdd, loads, jac),
-            9..=10 => skeleton_linearized::<20>(self, q, qd, qdd, loads, jac),
-            11 => skeleton_linearized::<22>(self, q, qd, qdd, loads, jac),
-            _ => skeleton_linearized::<24>(self, q, qd, qdd, loads, jac),
-        }
-        for i in 0..n {
-            jac.f[i] = qd[i] - xdot[i];
-            let (tau, dtau) = self.passive_moment(i, q[i], qd[i]);
-            jac.f[n + i] += tau;
-            jac.f2_q[(i, i)] += dtau;
-            jac.f2_qd[(i, i)] -= self.b_nms;
-        }
+        let q = &x[l.q()];
         self.paths
             .lengths(q, &mut jac.paths, &mut jac.length_m, &mut jac.dl);
         // Every slice has exactly m entries, so the loop indexes without checks.
@@ -348,6 +330,51 @@ impl Plant {
             f3[j] = c.g;
             (f4[j], rate[j], df4_du[j]) = self.activation(j, a[j], adot[j], u[j]);
         }
+    }
+
+    /// The residual f at (x, ẋ, u) with everything but the skeleton's blocks new: ∂L/∂q,
+    /// the muscles' partials, the passive joint stiffness and the muscles' ∂F/∂L terms of
+    /// ∂f₂/∂q; the skeleton's part of ∂f₂/∂q (with Σ_j F_j ∇²L_j), ∂f₂/∂q̇ and M stay those
+    /// of the last [`Plant::linearize`]. What a W-method step needs
+    /// ([`super::Stepper::with_jacobian_reuse`]): the skeleton pass runs in f64, not in
+    /// 2n-direction dual numbers.
+    pub(crate) fn refresh(
+        &self,
+        x: &[f64],
+        xdot: &[f64],
+        u: &[f64],
+        loads: &Loads,
+        jac: &mut Jacobians,
+    ) {
+        let n = self.ndof();
+        let l = self.layout();
+        let (q, qd, qdd) = (&x[l.q()], &x[l.qdot()], &xdot[l.qdot()]);
+        jac.forces_f64.resize(n, 0.0);
+        generalized_forces(
+            self,
+            q,
+            qd,
+            qdd,
+            loads,
+            &mut jac.skeleton_f64,
+            &mut jac.forces_f64,
+        );
+        jac.f.as_mut_slice()[n..2 * n].copy_from_slice(&jac.forces_f64);
+        self.muscle_rows(x, xdot, u, jac);
+        self.assemble(q, qd, xdot, jac);
+    }
+
+    /// The rows every step takes anew on top of the skeleton pass's f₂ and the kept
+    /// ∂f₂/∂q: f₁, the passive joint moments, Σ_j F_j ∂L_j and Σ_j ∂F_j/∂Lm ∂L_j∂L_jᵀ.
+    fn assemble(&self, q: &[f64], qd: &[f64], xdot: &[f64], jac: &mut Jacobians) {
+        let n = self.ndof();
+        jac.f2_q.copy_from(&jac.f2_q_kept);
+        for i in 0..n {
+            jac.f[i] = qd[i] - xdot[i];
+            let (tau, dtau) = self.passive_moment(i, q[i], qd[i]);
+            jac.f[n + i] += tau;
+            jac.f2_q[(i, i)] += dtau;
+        }
         // f₂ −= Σ_j F_j ∂L_j and ∂f₂/∂q −= Σ_j ∂F_j/∂Lm ∂L_j∂L_jᵀ.
         let mut force_sum = [0.0; MAX_DOFS];
         let mut stiffness = [0.0; MAX_DOFS * MAX_DOFS];
@@ -365,9 +392,42 @@ impl Plant {
         for (f2, s) in jac.f.as_mut_slice()[n..2 * n].iter_mut().zip(&force_sum) {
             *f2 -= s;
         }
+    }
+
+    /// The residual and all Jacobians at (x, ẋ, u), written into `jac`.
+    pub fn linearize(
+        &self,
+        x: &[f64],
+        xdot: &[f64],
+        u: &[f64],
+        loads: &Loads,
+        jac: &mut Jacobians,
+    ) {
+        let (n, m) = (self.ndof(), self.nmus());
+        if jac.n != n || jac.m != m {
+            *jac = Jacobians::new(self); // built for another plant
+        }
+        let l = self.layout();
+        let (q, qd, qdd) = (&x[l.q()], &x[l.qdot()], &xdot[l.qdot()]);
+        // One dual direction per q and per q̇ (N = 2n), up to MAX_DOFS = 12.
+        match n {
+            0..=2 => skeleton_linearized::<4>(self, q, qd, qdd, loads, jac),
+            3..=4 => skeleton_linearized::<8>(self, q, qd, qdd, loads, jac),
+            5 => skeleton_linearized::<10>(self, q, qd, qdd, loads, jac),
+            6 => skeleton_linearized::<12>(self, q, qd, qdd, loads, jac),
+            7..=8 => skeleton_linearized::<16>(self, q, qd, qdd, loads, jac),
+            9..=10 => skeleton_linearized::<20>(self, q, qd, qdd, loads, jac),
+            11 => skeleton_linearized::<22>(self, q, qd, qdd, loads, jac),
+            _ => skeleton_linearized::<24>(self, q, qd, qdd, loads, jac),
+        }
+        for i in 0..n {
+            jac.f2_qd[(i, i)] -= self.b_nms;
+        }
+        self.muscle_rows(x, xdot, u, jac);
         // −Σ_j F_j ∇²L_j, summed over the shared monomials.
         self.paths
-            .add_weighted_hessian(&mut jac.paths, &jac.force_n, -1.0, &mut jac.f2_q);
+            .add_weighted_hessian(&mut jac.paths, &jac.force_n, -1.0, &mut jac.f2_q_kept);
+        self.assemble(q, qd, xdot, jac);
     }
 }
 

@@ -9,6 +9,13 @@
 //! Δq̇ = r₁ + Δq/h. Eliminating Δa, Δs and Δq̇ leaves one n×n system (a Schur
 //! complement whose muscle part is a sum of rank-1 terms), so a step costs O(n³ + m·n²)
 //! instead of a dense (2n+2m)³ factorisation.
+//!
+//! [`Stepper::with_jacobian_reuse`] makes it a W-method (Steihaug & Wolfbrandt 1979;
+//! Hairer & Wanner, *Solving ODEs II*, §IV.7): the skeleton's blocks ∂f₂/∂q, ∂f₂/∂q̇ and
+//! M are kept for up to k steps while the residual, ∂L/∂q and the muscles' diagonal
+//! blocks are new at every step. A linearly implicit Euler step is first-order for any
+//! such matrix and its fixed points are those of f, so equilibria do not move; the
+//! 2n-direction dual-number pass is the step's largest cost.
 
 use super::kernels::{add_couplings, all_finite, axpy};
 use super::{Jacobians, Loads, Plant, SimError, input_error};
@@ -59,6 +66,11 @@ pub struct Stepper {
     da: Vec<f64>,
     k_weight: Vec<f64>,
     r_weight: Vec<f64>,
+    /// Steps a linearisation of the skeleton may serve (1: every step, DAS3's method).
+    reuse_steps: usize,
+    /// Steps served by the one in `jac`; `None` when it must be taken anew.
+    jac_age: Option<usize>,
+    linearizations: u64,
 }
 
 impl Stepper {
@@ -90,14 +102,36 @@ impl Stepper {
             da: vec![0.0; plant.nmus()],
             k_weight: vec![0.0; plant.nmus()],
             r_weight: vec![0.0; plant.nmus()],
+            reuse_steps: 1,
+            jac_age: None,
+            linearizations: 0,
         })
+    }
+
+    /// Let one linearisation of the skeleton serve up to `steps` steps (see the module
+    /// doc); 0 and 1 mean every step. [`Stepper::expire_jacobians`] forces a new one
+    /// earlier, for example where the excitation jumps.
+    pub fn with_jacobian_reuse(mut self, steps: usize) -> Stepper {
+        self.reuse_steps = steps.max(1);
+        self
+    }
+
+    /// Take the next step's Jacobians anew.
+    pub fn expire_jacobians(&mut self) {
+        self.jac_age = None;
+    }
+
+    /// Full linearisations taken so far (one per step without reuse).
+    pub fn linearizations(&self) -> u64 {
+        self.linearizations
     }
 
     pub fn q(&self, plant: &Plant) -> &[f64] {
         &self.x[plant.layout().q()]
     }
 
-    /// Jacobians from the last step's linearisation point.
+    /// Jacobians from the last step's linearisation point (with reuse, the skeleton's
+    /// blocks may be those of an earlier step).
     pub fn last_jacobians(&self) -> &Jacobians {
         &self.jac
     }
@@ -142,7 +176,22 @@ impl Stepper {
         loads.validate()?;
         let h = self.h_s;
         let (is, ia) = (2 * n, 2 * n + m);
-        plant.linearize(&self.x, &self.xdot, &self.u_prev, loads, &mut self.jac);
+        // A spring changes the skeleton's blocks, and another plant their sizes.
+        let age = self.jac_age.filter(|&age| {
+            age < self.reuse_steps && spring.is_none() && self.jac.n == n && self.jac.m == m
+        });
+        match age {
+            Some(_) => plant.refresh(&self.x, &self.xdot, &self.u_prev, loads, &mut self.jac),
+            None => {
+                plant.linearize(&self.x, &self.xdot, &self.u_prev, loads, &mut self.jac);
+                self.linearizations += 1;
+            }
+        }
+        // Blocks changed by a spring serve this step only.
+        self.jac_age = match spring {
+            Some(_) => None,
+            None => Some(age.map_or(1, |a| a + 1)),
+        };
         if let Some(sp) = spring {
             // f₂ is "applied minus inertial": Q adds to it, and ∂Q/∂q = −K, ∂Q/∂q̇ = −D.
             for i in 0..n {
@@ -277,6 +326,7 @@ impl Stepper {
         loads.validate()?;
         let h = self.h_s;
         plant.linearize(&self.x, &self.xdot, &self.u_prev, loads, &mut self.jac);
+        self.jac_age = None;
         let (dfdx, dfdxd, dfdu) = self.jac.to_dense();
         let a = &dfdx + &dfdxd / h;
         let du = DVector::from_iterator(m, u.iter().zip(&self.u_prev).map(|(a, b)| a - b));
@@ -414,6 +464,83 @@ mod default_arm_tests {
                 .map(|(p, q)| (p - q).abs())
                 .fold(0.0, f64::max);
         assert!(diff < 1e-9, "{diff}");
+    }
+
+    /// The W-method (one linearisation per 11 steps of 3 ms, the excitation held over
+    /// each 11, as the treatment loop steps) keeps the passive equilibrium, follows an
+    /// h/10 every-step reference as closely as the every-step method does, and
+    /// linearises anew for every spring step.
+    #[test]
+    fn jacobian_reuse_keeps_equilibria_and_the_accuracy_of_the_every_step_method() {
+        use crate::sim::JointSpring;
+        use nalgebra::DMatrix;
+        let plant = Plant::new(default_model()).expect("default arm compiles");
+        let (n, m) = (plant.ndof(), plant.nmus());
+        let x0 = plant.passive_equilibrium(None).expect("equilibrium").x;
+        let loads = Loads::default();
+        let h = 0.003;
+        let mut rest = Stepper::new(&plant, x0.clone(), h)
+            .expect("stepper")
+            .with_jacobian_reuse(11);
+        for _ in 0..300 {
+            rest.step(&plant, &vec![0.0; m], &loads).expect("step");
+        }
+        let drift = (0..n)
+            .map(|i| (rest.x[i] - x0[i]).abs())
+            .fold(0.0, f64::max);
+        assert!(drift < 1e-6, "the equilibrium moved by {drift} rad");
+        assert_eq!(rest.linearizations(), 300_u64.div_ceil(11));
+
+        let mut reuse = Stepper::new(&plant, x0.clone(), h)
+            .expect("stepper")
+            .with_jacobian_reuse(11);
+        let mut every = Stepper::new(&plant, x0.clone(), h).expect("stepper");
+        let mut fine = Stepper::new(&plant, x0.clone(), h / 10.0).expect("stepper");
+        let (mut err_reuse_m, mut err_every_m) = (0.0_f64, 0.0_f64);
+        for update in 0..60 {
+            // 2 s at 30 Hz: a new excitation per update, held, as stimulation is.
+            let u: Vec<f64> = (0..m)
+                .map(|i| 0.25 + 0.2 * ((update as f64) * 0.2 + i as f64 * 0.37).sin())
+                .collect();
+            reuse.expire_jacobians();
+            for _ in 0..11 {
+                reuse.step(&plant, &u, &loads).expect("reuse step");
+                every.step(&plant, &u, &loads).expect("every step");
+                for _ in 0..10 {
+                    fine.step(&plant, &u, &loads).expect("fine step");
+                }
+                let w = plant.wrist_position(&fine.x[..n]);
+                let d = |x: &[f64]| {
+                    let v = plant.wrist_position(&x[..n]);
+                    (0..3).map(|i| (v[i] - w[i]).powi(2)).sum::<f64>().sqrt()
+                };
+                err_reuse_m = err_reuse_m.max(d(&reuse.x));
+                err_every_m = err_every_m.max(d(&every.x));
+            }
+        }
+        assert_eq!(reuse.linearizations(), 60);
+        assert!(
+            err_reuse_m <= 1.25 * err_every_m + 5e-4,
+            "reuse {err_reuse_m} m against every step {err_every_m} m"
+        );
+
+        let spring = JointSpring {
+            force_nm: vec![1.0; n],
+            stiffness: DMatrix::identity(n, n) * 50.0,
+            damping: DMatrix::identity(n, n),
+        };
+        let mut a = Stepper::new(&plant, x0.clone(), h)
+            .expect("stepper")
+            .with_jacobian_reuse(11);
+        let mut b = Stepper::new(&plant, x0, h).expect("stepper");
+        for _ in 0..5 {
+            a.step_with_spring(&plant, &vec![0.2; m], &loads, &spring)
+                .expect("spring step");
+            b.step_with_spring(&plant, &vec![0.2; m], &loads, &spring)
+                .expect("spring step");
+        }
+        assert_eq!(a.x, b.x);
+        assert_eq!(a.linearizations(), 5);
     }
 
     /// A spring far stiffer than an explicit 1 ms step survives (K·h²/I ≫ 4 for the
