@@ -566,8 +566,9 @@ pub enum Linearization {
     /// Every step: DAS3's Rosenbrock step.
     EveryStep,
     /// At each stimulation update, where the excitation jumps, and then for the update
-    /// period's steps (11 at 3 ms and 30 Hz). Measured on the default arm: 6.3 against
-    /// 11.6 µs per step (`fesarm bench step --h-s 0.003 --jacobian-reuse 11`).
+    /// period's steps (11 at 3 ms and 30 Hz). Measured on the default arm: 6.5 against
+    /// 11.2 µs per step (`fesarm bench step --h-s 0.003 --jacobian-reuse 11`), a
+    /// session's whole update 97.8 against 148.2 µs (`fesarm bench control`).
     #[default]
     OncePerUpdate,
 }

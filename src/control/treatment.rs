@@ -596,6 +596,9 @@ impl<'a> TreatmentLoop<'a> {
             ));
         }
         let controller = StaticController::new(knowledge, state.controller_settings.clone())?;
+        let mut state = state;
+        // `plant` may be another arm than the kept linearisation's.
+        state.stepper.expire_jacobians();
         Ok(TreatmentLoop {
             plant,
             controller: Some(controller),

@@ -11,11 +11,13 @@
 //! instead of a dense (2n+2m)³ factorisation.
 //!
 //! [`Stepper::with_jacobian_reuse`] makes it a W-method (Steihaug & Wolfbrandt 1979;
-//! Hairer & Wanner, *Solving ODEs II*, §IV.7): the skeleton's blocks ∂f₂/∂q, ∂f₂/∂q̇ and
-//! M are kept for up to k steps while the residual, ∂L/∂q and the muscles' diagonal
-//! blocks are new at every step. A linearly implicit Euler step is first-order for any
-//! such matrix and its fixed points are those of f, so equilibria do not move; the
-//! 2n-direction dual-number pass is the step's largest cost.
+//! Hairer & Wanner, *Solving ODEs II*, §IV.7): the skeleton's blocks (its part of
+//! ∂f₂/∂q with Σ F ∇²L, ∂f₂/∂q̇ and M) are kept for up to k steps while the residual,
+//! ∂L/∂q, the muscles' partials and the passive-joint and tendon stiffness are new at
+//! every step (keeping those too diverged at a joint limit). A linearly implicit Euler
+//! step is first-order for any such matrix and its fixed points are those of f, so
+//! equilibria do not move; the 2n-direction dual-number pass it skips was the step's
+//! largest cost.
 
 use super::kernels::{add_couplings, all_finite, axpy};
 use super::{Jacobians, Loads, Plant, SimError, input_error};
