@@ -9,7 +9,7 @@ use super::dual::Dual;
 use super::dual::Real;
 use super::kernels::add_couplings;
 use super::multibody::{MbScratch, generalized_forces};
-use super::muscle::{PathScratch, PowTable};
+use super::muscle::PathScratch;
 use super::spatial::{dot, mat_vec, rotate_inertia};
 use super::{Loads, Plant};
 use crate::model::MAX_DOFS;
@@ -55,7 +55,6 @@ pub struct Jacobians {
     f2_q_kept: DMatrix<f64>,
     /// The f64 skeleton pass of [`Plant::refresh`].
     skeleton_f64: MbScratch<f64>,
-    forces_f64: Vec<f64>,
 }
 
 /// Reusable dual-number buffers for the skeleton pass, kept between evaluations so the
@@ -100,7 +99,6 @@ impl Jacobians {
             skeleton: SkeletonScratch::default(),
             f2_q_kept: DMatrix::zeros(n, n),
             skeleton_f64: MbScratch::new(),
-            forces_f64: vec![0.0; n],
         }
     }
 
@@ -268,34 +266,11 @@ impl Plant {
         (tau, dtau)
     }
 
-    /// The residual f(x, ẋ, u) only.
+    /// The residual f(x, ẋ, u) only: [`Plant::refresh`]'s rows on a fresh workspace.
     pub fn residual(&self, x: &[f64], xdot: &[f64], u: &[f64], loads: &Loads) -> DVector<f64> {
-        let (n, m) = (self.ndof(), self.nmus());
-        let l = self.layout();
-        let mut f = DVector::zeros(self.nstates());
-        let (q, qd, qdd) = (&x[l.q()], &x[l.qdot()], &xdot[l.qdot()]);
-        let mut sc = MbScratch::<f64>::new();
-        let mut q_forces = vec![0.0; n];
-        generalized_forces(self, q, qd, qdd, loads, &mut sc, &mut q_forces);
-        for i in 0..n {
-            f[i] = qd[i] - xdot[i];
-            f[n + i] = q_forces[i] + self.passive_moment(i, q[i], qd[i]).0;
-        }
-        let pow = PowTable::new(q);
-        let mut grad = [0.0; crate::model::MAX_DOFS];
-        for j in 0..m {
-            let path = &self.muscles[j].path;
-            let lm = path.value_grad(&pow, &mut grad);
-            let c = self.contraction(j, lm, x[2 * n + j], xdot[2 * n + j], x[2 * n + m + j]);
-            for (k, &d) in path.dofs.iter().enumerate() {
-                f[n + d] -= grad[k] * c.force_n;
-            }
-            f[2 * n + j] = c.g;
-            f[2 * n + m + j] = self
-                .activation(j, x[2 * n + m + j], xdot[2 * n + m + j], u[j])
-                .0;
-        }
-        f
+        let mut jac = Jacobians::new(self);
+        self.refresh(x, xdot, u, loads, &mut jac);
+        jac.f
     }
 
     /// f₃, f₄, the lengths and ∂L/∂q, and every element's partials at (x, ẋ, u).
@@ -349,17 +324,8 @@ impl Plant {
         let n = self.ndof();
         let l = self.layout();
         let (q, qd, qdd) = (&x[l.q()], &x[l.qdot()], &xdot[l.qdot()]);
-        jac.forces_f64.resize(n, 0.0);
-        generalized_forces(
-            self,
-            q,
-            qd,
-            qdd,
-            loads,
-            &mut jac.skeleton_f64,
-            &mut jac.forces_f64,
-        );
-        jac.f.as_mut_slice()[n..2 * n].copy_from_slice(&jac.forces_f64);
+        let f2 = &mut jac.f.as_mut_slice()[n..2 * n];
+        generalized_forces(self, q, qd, qdd, loads, &mut jac.skeleton_f64, f2);
         self.muscle_rows(x, xdot, u, jac);
         self.assemble(q, qd, xdot, jac);
     }

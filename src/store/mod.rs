@@ -239,6 +239,11 @@ impl Store {
                 return;
             }
         }
+        self.queue(record);
+    }
+
+    /// Send a record whose budget place is taken; a full queue drops it.
+    fn queue(&self, record: LogRecord) {
         if let Err(e) = self.log_tx.try_send(record) {
             let n = self
                 .dropped
@@ -252,6 +257,20 @@ impl Store {
             if let Some(s) = e.into_inner().budgeted_session() {
                 self.budgets.release([(s, 1)]);
             }
+        }
+    }
+
+    /// [`Store::log`] for a record of `session` that is built only when its budget has
+    /// room: at 300 sessions on 2 cores most records are dropped, and serialising them
+    /// first cost the ticks' CPU for nothing.
+    pub fn log_for(&self, session: &str, build: impl FnOnce() -> LogRecord) {
+        if self.budgets.take(session) {
+            let record = build();
+            debug_assert_eq!(record.budgeted_session(), Some(session));
+            self.queue(record);
+        } else {
+            self.dropped
+                .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         }
     }
 
