@@ -232,14 +232,19 @@ impl Store {
     /// [`SESSION_RECORD_BUDGET`], or a full queue, drops it: counted
     /// ([`Store::dropped_records`]) and logged.
     pub fn log(&self, record: LogRecord) {
-        if let Some(s) = record.budgeted_session() {
-            if !self.budgets.take(s) {
-                self.dropped
-                    .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                return;
-            }
+        if record.budgeted_session().is_none_or(|s| self.admit(s)) {
+            self.queue(record);
         }
-        self.queue(record);
+    }
+
+    /// Take a place in `session`'s budget, or count the record dropped.
+    fn admit(&self, session: &str) -> bool {
+        let admitted = self.budgets.take(session);
+        if !admitted {
+            self.dropped
+                .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        }
+        admitted
     }
 
     /// Send a record whose budget place is taken; a full queue drops it.
@@ -264,13 +269,10 @@ impl Store {
     /// room: at 300 sessions on 2 cores most records are dropped, and serialising them
     /// first cost the ticks' CPU for nothing.
     pub fn log_for(&self, session: &str, build: impl FnOnce() -> LogRecord) {
-        if self.budgets.take(session) {
+        if self.admit(session) {
             let record = build();
             debug_assert_eq!(record.budgeted_session(), Some(session));
             self.queue(record);
-        } else {
-            self.dropped
-                .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         }
     }
 
