@@ -346,6 +346,11 @@ async fn run_stream(
         let result = loop {
             let wait = stall_wait(stalled, progress_at);
             tokio::select! {
+                // A reply in hand is judged by when the actor completed it (below), not
+                // by when this task was polled: on 2 cores at 300 sessions a runtime
+                // worker can be 100 ms late, and an unbiased select then cut stimulation
+                // for updates computed in time.
+                biased;
                 r = &mut reply => break r,
                 _ = tokio::time::sleep(wait), if !stalled => {
                     stalled = true;
@@ -368,6 +373,29 @@ async fn run_stream(
             Ok(updates) => {
                 last_seq = Some(seq);
                 h.counters.frames_accepted.fetch_add(1, Ordering::Relaxed);
+                // When the actor completed the frame's updates (all at once).
+                let done = updates
+                    .last()
+                    .map(|u| received + Duration::from_micros(u.server_latency_us));
+                if !stalled && done.is_some_and(|d| d > progress_at + STALL_TIMEOUT) {
+                    // Completed after the deadline: the stall is this frame's.
+                    stalled = true;
+                    stale = true;
+                    let st = service.stop_stimulation(&h, StopReason::Stall).await;
+                    if !send_stall(
+                        &service,
+                        &h,
+                        &out,
+                        st,
+                        &last,
+                        last_seq.unwrap_or(0),
+                        rejected,
+                    )
+                    .await
+                    {
+                        break Some(StopReason::Disconnect);
+                    }
+                }
                 if stale {
                     tracing::warn!(session = %session_id, seq, updates = updates.len(), "a frame's updates came after a stall: not sent");
                     continue;

@@ -339,8 +339,9 @@ fn run_in(args: &LoadtestArgs, dir: &std::path::Path) -> Result<(), CliError> {
             g("cpu_generator_s")
         );
         println!(
-            "store: {} log records dropped (full queue), {} in failed batches",
+            "store: {} log records dropped (of them stimulation log {}; budgets or a full queue), {} in failed batches",
             g("log_records_dropped"),
+            g("stimulation_records_dropped"),
             g("log_records_failed")
         );
         println!(
@@ -553,6 +554,7 @@ async fn drive(
         "server_latency_p99_us": percentile(&mut lat, 99.0),
         "server_latency_max_us": lat.last().copied().unwrap_or(0),
         "log_records_dropped": lost("fesarm_log_records_dropped_total"),
+        "stimulation_records_dropped": lost("fesarm_stimulation_records_dropped_total"),
         "log_records_failed": lost("fesarm_log_records_failed_total"),
         // Where the two cores went while the sessions streamed (core-seconds).
         "cpu_server_s": cpu_after.server_s - cpu_before.server_s,

@@ -56,6 +56,14 @@ impl Histogram {
     }
 }
 
+/// The store's lost records, for [`Metrics::render`].
+#[derive(Debug, Clone, Copy, Default)]
+pub struct StoreLosses {
+    pub dropped: u64,
+    pub dropped_stimulation: u64,
+    pub failed: u64,
+}
+
 #[derive(Debug, Default)]
 pub struct Metrics {
     http: Mutex<BTreeMap<(String, String, u16), u64>>,
@@ -117,7 +125,7 @@ impl Metrics {
         }
     }
 
-    pub fn render(&self, dropped_records: u64, failed_records: u64) -> String {
+    pub fn render(&self, store: StoreLosses) -> String {
         let mut out = String::new();
         let _ = writeln!(
             out,
@@ -234,14 +242,20 @@ impl Metrics {
         counter(
             &mut out,
             "fesarm_log_records_dropped_total",
-            "Telemetry records dropped by a full write queue.",
-            dropped_records,
+            "Telemetry, stimulation-log and state-snapshot records dropped (a session's budget or a full write queue).",
+            store.dropped,
+        );
+        counter(
+            &mut out,
+            "fesarm_stimulation_records_dropped_total",
+            "Of the dropped records, the stimulation log's (telemetry is dropped first).",
+            store.dropped_stimulation,
         );
         counter(
             &mut out,
             "fesarm_log_records_failed_total",
             "Telemetry, stimulation-log and session-state records whose batch write failed.",
-            failed_records,
+            store.failed,
         );
         let _ = writeln!(
             out,

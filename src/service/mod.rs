@@ -546,8 +546,11 @@ impl Service {
 
     /// The metrics in Prometheus text.
     pub fn render_metrics(&self) -> String {
-        self.metrics
-            .render(self.store.dropped_records(), self.store.failed_records())
+        self.metrics.render(metrics::StoreLosses {
+            dropped: self.store.dropped_records(),
+            dropped_stimulation: self.store.dropped_stimulation_records(),
+            failed: self.store.failed_records(),
+        })
     }
 
     /// The audit log, newest first: a clinic's admin reads their clinic's, an operator

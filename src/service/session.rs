@@ -17,7 +17,9 @@ use crate::control::ArmKnowledge;
 use crate::ident::identify::Identified;
 use crate::sim::Plant;
 use crate::stim::{Recruitment, SafetyLimits, StimCommand};
-use crate::store::{LogRecord, SessionStatus, StateRow, StimulationRow, Store, TelemetryRow};
+use crate::store::{
+    LogRecord, RecordKind, SessionStatus, StateRow, StimulationRow, Store, TelemetryRow,
+};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Instant;
@@ -230,14 +232,15 @@ fn save_state(init: &ActorInit, state: &EngineState) {
 }
 
 fn log_stimulation(init: &ActorInit, t_s: f64, reason: &str, commands: &[StimCommand]) {
-    init.store.log_for(&init.session_id, || {
-        LogRecord::Stimulation(StimulationRow {
-            session_id: init.session_id.clone(),
-            t_s,
-            reason: reason.into(),
-            commands_json: serde_json::to_string(commands).unwrap_or_default(),
-        })
-    });
+    init.store
+        .log_for(&init.session_id, RecordKind::Stimulation, || {
+            LogRecord::Stimulation(StimulationRow {
+                session_id: init.session_id.clone(),
+                t_s,
+                reason: reason.into(),
+                commands_json: serde_json::to_string(commands).unwrap_or_default(),
+            })
+        });
 }
 
 /// Attempts at writing a fault before the session answers again.
@@ -388,18 +391,19 @@ fn run(mut init: ActorInit, mut rx: mpsc::Receiver<Msg>) {
                     let r = r.map(|ups| {
                         for up in &ups {
                             init.metrics.tick(latency_us as f64 * 1e-6);
-                            init.store.log_for(&init.session_id, || {
-                                LogRecord::Telemetry(TelemetryRow {
-                                    session_id: init.session_id.clone(),
-                                    update_index: up.update_index,
-                                    t_s: up.t_s,
-                                    wrist_m: up.wrist_m,
-                                    wrist_error_m: up.wrist_error_norm_m,
-                                    voluntary_share: up.voluntary_share,
-                                    u: up.u_applied.clone(),
-                                    latency_us,
-                                })
-                            });
+                            init.store
+                                .log_for(&init.session_id, RecordKind::Telemetry, || {
+                                    LogRecord::Telemetry(TelemetryRow {
+                                        session_id: init.session_id.clone(),
+                                        update_index: up.update_index,
+                                        t_s: up.t_s,
+                                        wrist_m: up.wrist_m,
+                                        wrist_error_m: up.wrist_error_norm_m,
+                                        voluntary_share: up.voluntary_share,
+                                        u: up.u_applied.clone(),
+                                        latency_us,
+                                    })
+                                });
                             log_stimulation(&init, up.t_s, "control", &up.commands);
                         }
                         ups.into_iter().map(|u| (u, latency_us)).collect()

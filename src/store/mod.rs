@@ -60,8 +60,54 @@ pub struct Store {
     flush_now: std::sync::Arc<tokio::sync::Notify>,
     /// Each session's share of the queue.
     budgets: std::sync::Arc<Budgets>,
-    dropped: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    dropped: std::sync::Arc<Dropped>,
     failed: std::sync::Arc<std::sync::atomic::AtomicU64>,
+}
+
+/// A budgeted record's kind. Telemetry gives way to the stimulation log under overload:
+/// the log is the safety record of what was sent to the patient (and of every stop),
+/// telemetry only the dashboards' trace. At 300 sessions on 2 cores the writer keeps
+/// about a quarter of the 18,000 rows/s offered, and both kinds were dropped alike.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RecordKind {
+    Telemetry,
+    Stimulation,
+}
+
+/// Records dropped, by kind (`None`: a state snapshot, which has no budget).
+#[derive(Debug, Default)]
+struct Dropped {
+    telemetry: std::sync::atomic::AtomicU64,
+    stimulation: std::sync::atomic::AtomicU64,
+    snapshots: std::sync::atomic::AtomicU64,
+}
+
+impl Dropped {
+    fn of(&self, kind: Option<RecordKind>) -> &std::sync::atomic::AtomicU64 {
+        match kind {
+            Some(RecordKind::Telemetry) => &self.telemetry,
+            Some(RecordKind::Stimulation) => &self.stimulation,
+            None => &self.snapshots,
+        }
+    }
+
+    /// Count one; the total so far.
+    fn count(&self, kind: Option<RecordKind>) -> u64 {
+        self.of(kind)
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        self.total()
+    }
+
+    fn total(&self) -> u64 {
+        [
+            None,
+            Some(RecordKind::Telemetry),
+            Some(RecordKind::Stimulation),
+        ]
+        .map(|k| self.of(k).load(std::sync::atomic::Ordering::Relaxed))
+        .iter()
+        .sum()
+    }
 }
 
 /// Records one session may have queued for the batch writer at once (issue 21): at 30
@@ -70,6 +116,10 @@ pub struct Store {
 /// shared queue ([`LOG_QUEUE`]). A session beyond it (a REST EMG batch of minutes of
 /// signal, say) loses its own rows, not another session's.
 pub const SESSION_RECORD_BUDGET: usize = 2048;
+
+/// Of a session's budget, the places its telemetry may hold (17 s of its 30 Hz rows): the
+/// rest stays free for its stimulation log ([`RecordKind`]).
+pub const SESSION_TELEMETRY_BUDGET: usize = SESSION_RECORD_BUDGET / 4;
 
 /// The records each session has queued, and what it lost since it last had none queued.
 #[derive(Default)]
@@ -80,7 +130,23 @@ struct Budgets {
 #[derive(Default)]
 struct Queued {
     records: usize,
+    /// Of `records`, telemetry.
+    telemetry: usize,
     dropped: u64,
+}
+
+/// Budget places taken by one session's records in a batch.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+struct Taken {
+    records: usize,
+    telemetry: usize,
+}
+
+impl Taken {
+    fn add(&mut self, kind: RecordKind) {
+        self.records += 1;
+        self.telemetry += usize::from(kind == RecordKind::Telemetry);
+    }
 }
 
 impl Budgets {
@@ -89,15 +155,19 @@ impl Budgets {
     }
 
     /// Take a place for one record of `session`; false (and the drop counted and logged)
-    /// if the session has used its budget.
-    fn take(&self, session: &str) -> bool {
+    /// if the session has used its budget, or its telemetry its share of it.
+    fn take(&self, session: &str, kind: RecordKind) -> bool {
         let mut m = self.lock();
         let q = match m.get_mut(session) {
             Some(q) => q,
             None => m.entry(session.to_string()).or_default(),
         };
-        if q.records < SESSION_RECORD_BUDGET {
+        let telemetry = kind == RecordKind::Telemetry;
+        if q.records < SESSION_RECORD_BUDGET
+            && (!telemetry || q.telemetry < SESSION_TELEMETRY_BUDGET)
+        {
             q.records += 1;
+            q.telemetry += usize::from(telemetry);
             return true;
         }
         q.dropped += 1;
@@ -105,6 +175,7 @@ impl Budgets {
         if q.dropped % 1000 == 1 {
             tracing::warn!(
                 session = %session,
+                kind = ?kind,
                 dropped = q.dropped,
                 budget = SESSION_RECORD_BUDGET,
                 "the session's telemetry and stimulation-log records exceed its share of the write queue: dropping its newest"
@@ -115,11 +186,12 @@ impl Budgets {
 
     /// Give back the places of records written (or failed); a session with none left
     /// queued is forgotten.
-    fn release<'a>(&self, counts: impl IntoIterator<Item = (&'a str, usize)>) {
+    fn release<'a>(&self, counts: impl IntoIterator<Item = (&'a str, Taken)>) {
         let mut m = self.lock();
         for (session, n) in counts {
             if let Some(q) = m.get_mut(session) {
-                q.records = q.records.saturating_sub(n);
+                q.records = q.records.saturating_sub(n.records);
+                q.telemetry = q.telemetry.saturating_sub(n.telemetry);
                 if q.records == 0 {
                     m.remove(session);
                 }
@@ -140,11 +212,11 @@ pub enum LogRecord {
 }
 
 impl LogRecord {
-    /// The session of a record that counts against a session's budget.
-    fn budgeted_session(&self) -> Option<&str> {
+    /// The session and kind of a record that counts against a session's budget.
+    fn budgeted(&self) -> Option<(&str, RecordKind)> {
         match self {
-            LogRecord::Telemetry(t) => Some(&t.session_id),
-            LogRecord::Stimulation(s) => Some(&s.session_id),
+            LogRecord::Telemetry(t) => Some((&t.session_id, RecordKind::Telemetry)),
+            LogRecord::Stimulation(s) => Some((&s.session_id, RecordKind::Stimulation)),
             LogRecord::State(_) | LogRecord::Flush(_) => None,
         }
     }
@@ -180,7 +252,7 @@ impl Store {
             .connect_with(options(path)?.read_only(true))
             .await?;
         let (log_tx, log_rx) = tokio::sync::mpsc::channel(LOG_QUEUE);
-        let dropped = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+        let dropped = std::sync::Arc::new(Dropped::default());
         let failed = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
         let flush_now = std::sync::Arc::new(tokio::sync::Notify::new());
         let budgets = std::sync::Arc::new(Budgets::default());
@@ -229,56 +301,80 @@ impl Store {
     }
 
     /// Queue a high-rate record; never blocks. A record beyond its session's
-    /// [`SESSION_RECORD_BUDGET`], or a full queue, drops it: counted
+    /// [`SESSION_RECORD_BUDGET`] (telemetry: [`SESSION_TELEMETRY_BUDGET`]), or a full
+    /// queue (telemetry: all but [`STIMULATION_RESERVE`] places taken), drops it: counted
     /// ([`Store::dropped_records`]) and logged.
     pub fn log(&self, record: LogRecord) {
-        if record.budgeted_session().is_none_or(|s| self.admit(s)) {
+        if record
+            .budgeted()
+            .is_none_or(|(session, kind)| self.admit(session, kind))
+        {
             self.queue(record);
         }
     }
 
-    /// Take a place in `session`'s budget, or count the record dropped.
-    fn admit(&self, session: &str) -> bool {
-        let admitted = self.budgets.take(session);
+    /// Take a place in `session`'s budget, or count the record dropped. Telemetry is also
+    /// dropped while fewer than [`STIMULATION_RESERVE`] places of the queue are free.
+    fn admit(&self, session: &str, kind: RecordKind) -> bool {
+        let reserved =
+            kind == RecordKind::Telemetry && self.log_tx.capacity() < STIMULATION_RESERVE;
+        let admitted = !reserved && self.budgets.take(session, kind);
         if !admitted {
-            self.dropped
-                .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            let n = self.dropped.count(Some(kind));
+            if reserved && n % 1000 == 1 {
+                tracing::warn!(
+                    dropped_total = n,
+                    "the write queue is nearly full: telemetry dropped to keep room for the stimulation log"
+                );
+            }
         }
         admitted
     }
 
     /// Send a record whose budget place is taken; a full queue drops it.
     fn queue(&self, record: LogRecord) {
-        if let Err(e) = self.log_tx.try_send(record) {
-            let n = self
-                .dropped
-                .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-            if n % 1000 == 0 {
-                tracing::warn!(
-                    dropped_total = n + 1,
-                    "the write queue is full: a telemetry or stimulation-log record was dropped"
-                );
-            }
-            if let Some(s) = e.into_inner().budgeted_session() {
-                self.budgets.release([(s, 1)]);
-            }
+        let Err(e) = self.log_tx.try_send(record) else {
+            return;
+        };
+        let record = e.into_inner();
+        let budgeted = record.budgeted().map(|(_, kind)| kind);
+        let n = self.dropped.count(budgeted);
+        if n % 1000 == 1 {
+            tracing::warn!(
+                dropped_total = n,
+                kind = ?budgeted,
+                "the write queue is full: a telemetry, stimulation-log or state record was dropped"
+            );
+        }
+        if let Some((session, kind)) = record.budgeted() {
+            let mut taken = Taken::default();
+            taken.add(kind);
+            self.budgets.release([(session, taken)]);
         }
     }
 
     /// [`Store::log`] for a record of `session` that is built only when its budget has
     /// room: at 300 sessions on 2 cores most records are dropped, and serialising them
     /// first cost the ticks' CPU for nothing.
-    pub fn log_for(&self, session: &str, build: impl FnOnce() -> LogRecord) {
-        if self.admit(session) {
+    pub fn log_for(&self, session: &str, kind: RecordKind, build: impl FnOnce() -> LogRecord) {
+        if self.admit(session, kind) {
             let record = build();
-            debug_assert_eq!(record.budgeted_session(), Some(session));
+            debug_assert_eq!(record.budgeted(), Some((session, kind)));
             self.queue(record);
         }
     }
 
-    /// Records dropped because their session's budget or the queue was full.
+    /// Telemetry, stimulation-log and snapshot records dropped because their session's
+    /// budget or the queue was full.
     pub fn dropped_records(&self) -> u64 {
-        self.dropped.load(std::sync::atomic::Ordering::Relaxed)
+        self.dropped.total()
+    }
+
+    /// Of [`Store::dropped_records`], the stimulation log's.
+    pub fn dropped_stimulation_records(&self) -> u64 {
+        self.dropped
+            .of(Some(RecordKind::Stimulation))
+            .load(std::sync::atomic::Ordering::Relaxed)
     }
 
     /// Records the batch writer could not write (their batch failed; each failure is
@@ -317,6 +413,10 @@ impl Store {
 }
 
 const LOG_QUEUE: usize = 65_536;
+
+/// Places of the queue that telemetry may not take: once fewer are free, only the
+/// stimulation log and state snapshots are queued ([`RecordKind`]).
+pub const STIMULATION_RESERVE: usize = LOG_QUEUE / 4;
 const BATCH: usize = 16_384;
 /// How long the batch writer gathers records before it commits them (unless a flush
 /// asks sooner). Telemetry and the stimulation log are indexed by session, so every
@@ -355,12 +455,14 @@ async fn batch_writer(
             .iter()
             .filter(|r| !matches!(r, LogRecord::Flush(_)))
             .count() as u64;
-        let mut per_session = std::collections::HashMap::<String, usize>::new();
-        for s in batch.iter().filter_map(LogRecord::budgeted_session) {
+        let mut per_session = std::collections::HashMap::<String, Taken>::new();
+        for (s, kind) in batch.iter().filter_map(LogRecord::budgeted) {
             match per_session.get_mut(s) {
-                Some(n) => *n += 1,
+                Some(n) => n.add(kind),
                 None => {
-                    per_session.insert(s.to_string(), 1);
+                    let mut n = Taken::default();
+                    n.add(kind);
+                    per_session.insert(s.to_string(), n);
                 }
             }
         }

@@ -8,7 +8,8 @@
 
 use crate::service_common::*;
 use fesarm::store::{
-    AuditEntry, LogRecord, PatientRow, SessionStatus, Store, TelemetryRow, now_rfc3339,
+    AuditEntry, LogRecord, PatientRow, SessionStatus, StimulationRow, Store, TelemetryRow,
+    now_rfc3339,
 };
 use serde_json::{Value, json};
 use std::time::{Duration, Instant};
@@ -234,38 +235,36 @@ fn telemetry(session: &str, update_index: u64) -> LogRecord {
     })
 }
 
-/// A session that floods the batch writer loses its own rows only: another session's
-/// rows, queued between the flood's, are all written, and every dropped row is counted.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_flood_of_one_sessions_records_drops_none_of_anothers() {
-    let dir = TempDir::new("flood");
+/// A store in `dir` with one clinic and one patient, and a session of the patient per
+/// name (`ses_{name}`).
+async fn store_with_sessions(dir: &TempDir, names: &[String]) -> (Store, Vec<String>) {
     let store = Store::open(&dir.0.join("fesarm.db")).await.unwrap();
     let clinic = store.create_clinic("cli_flood", "Flood").await.unwrap();
     let now = now_rfc3339();
+    let patient = PatientRow {
+        id: "pat_flood".into(),
+        clinic_id: clinic.id.clone(),
+        name: "flood".into(),
+        model: "default".into(),
+        profile_json: None,
+        safety_limits_json: "{}".into(),
+        recruitment_json: "[]".into(),
+        stim_groups_json: "[]".into(),
+        emg_json: "{}".into(),
+        created_at: now.clone(),
+        updated_at: now,
+        archived_at: None,
+    };
+    let audit = AuditEntry {
+        clinic_id: Some(&clinic.id),
+        key_id: None,
+        action: "patient.create",
+        target_id: Some(&patient.id),
+        detail: json!({}),
+    };
+    store.insert_patient(&patient, &audit).await.unwrap();
     let mut sessions = Vec::new();
-    for name in ["flood", "quiet"] {
-        let patient = PatientRow {
-            id: format!("pat_{name}"),
-            clinic_id: clinic.id.clone(),
-            name: name.into(),
-            model: "default".into(),
-            profile_json: None,
-            safety_limits_json: "{}".into(),
-            recruitment_json: "[]".into(),
-            stim_groups_json: "[]".into(),
-            emg_json: "{}".into(),
-            created_at: now.clone(),
-            updated_at: now.clone(),
-            archived_at: None,
-        };
-        let audit = AuditEntry {
-            clinic_id: Some(&clinic.id),
-            key_id: None,
-            action: "patient.create",
-            target_id: Some(&patient.id),
-            detail: json!({}),
-        };
-        store.insert_patient(&patient, &audit).await.unwrap();
+    for name in names {
         let s = store
             .insert_session(
                 &format!("ses_{name}"),
@@ -279,6 +278,15 @@ async fn a_flood_of_one_sessions_records_drops_none_of_anothers() {
             .unwrap();
         sessions.push(s.id);
     }
+    (store, sessions)
+}
+
+/// A session that floods the batch writer loses its own rows only: another session's
+/// rows, queued between the flood's, are all written, and every dropped row is counted.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_flood_of_one_sessions_records_drops_none_of_anothers() {
+    let dir = TempDir::new("flood");
+    let (store, sessions) = store_with_sessions(&dir, &["flood".into(), "quiet".into()]).await;
     let (flood, quiet) = (&sessions[0], &sessions[1]);
     // 200,000 rows of one session at once (three times the shared queue), with one row
     // of the other session after every 400.
@@ -318,6 +326,73 @@ async fn a_flood_of_one_sessions_records_drops_none_of_anothers() {
         dropped,
         flood_rows - flood_written,
         "every dropped row is counted"
+    );
+    store.close().await;
+}
+
+/// Under overload the stimulation log is kept before telemetry: 200 sessions offer
+/// 120,000 telemetry rows at once (more than the shared queue holds, and each session's
+/// telemetry capped at a quarter of its budget), then 40 stimulation-log rows each. Every
+/// stimulation row is written, telemetry rows are dropped, and every drop is counted by
+/// kind.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_queue_drops_telemetry_before_the_stimulation_log() {
+    let dir = TempDir::new("overload");
+    let names: Vec<String> = (0..200).map(|k| format!("s{k:03}")).collect();
+    let (store, sessions) = store_with_sessions(&dir, &names).await;
+    let (telemetry_each, stimulation_each) = (600u64, 40u64);
+    for k in 0..telemetry_each {
+        for s in &sessions {
+            store.log(telemetry(s, k));
+        }
+    }
+    for k in 0..stimulation_each {
+        for s in &sessions {
+            store.log(LogRecord::Stimulation(StimulationRow {
+                session_id: s.clone(),
+                t_s: k as f64 / 30.0,
+                reason: "control".into(),
+                commands_json: "[]".into(),
+            }));
+        }
+    }
+    store.flush().await;
+    store.flush().await;
+    let (mut telemetry_written, mut stimulation_written) = (0u64, 0u64);
+    for s in &sessions {
+        telemetry_written += store
+            .telemetry(s, 0.0, f64::MAX, 100_000)
+            .await
+            .unwrap()
+            .len() as u64;
+        stimulation_written += store
+            .stimulation_log(s, 0.0, f64::MAX, 100_000)
+            .await
+            .unwrap()
+            .len() as u64;
+    }
+    let n = sessions.len() as u64;
+    let (dropped, dropped_stimulation) =
+        (store.dropped_records(), store.dropped_stimulation_records());
+    eprintln!(
+        "telemetry {telemetry_written} of {} written, stimulation log {stimulation_written} of {}; dropped {dropped} (stimulation {dropped_stimulation})",
+        n * telemetry_each,
+        n * stimulation_each
+    );
+    assert_eq!(
+        stimulation_written,
+        n * stimulation_each,
+        "no stimulation row is lost"
+    );
+    assert_eq!(dropped_stimulation, 0);
+    assert!(
+        telemetry_written < n * telemetry_each,
+        "the telemetry overflowed"
+    );
+    assert_eq!(
+        dropped,
+        n * telemetry_each - telemetry_written,
+        "every drop is counted"
     );
     store.close().await;
 }
