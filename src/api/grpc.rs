@@ -197,6 +197,20 @@ async fn send_stall(
     out.send(Ok(up)).await.is_ok()
 }
 
+/// A stall while the actor is free to answer: stop its stimulation, then send the zero
+/// update that it reports.
+async fn stop_for_stall(
+    service: &Service,
+    h: &SessionHandle,
+    out: &Out,
+    last: &Stopped,
+    seq: u64,
+    rejected: u64,
+) -> bool {
+    let st = service.stop_stimulation(h, StopReason::Stall).await;
+    send_stall(service, h, out, st, last, seq, rejected).await
+}
+
 /// The body of one `StreamEmg` call.
 async fn run_stream(
     service: Arc<Service>,
@@ -278,8 +292,7 @@ async fn run_stream(
                     r = tokio::time::timeout(wait, inbound.message()) => match r {
                         Err(_) if !stalled => {
                             stalled = true;
-                            let st = service.stop_stimulation(&h, StopReason::Stall).await;
-                            if !send_stall(&service, &h, &out, st, &last, last_seq.unwrap_or(0), rejected).await {
+                            if !stop_for_stall(&service, &h, &out, &last, last_seq.unwrap_or(0), rejected).await {
                                 break Some(StopReason::Disconnect);
                             }
                             continue;
@@ -381,17 +394,8 @@ async fn run_stream(
                     // Completed after the deadline: the stall is this frame's.
                     stalled = true;
                     stale = true;
-                    let st = service.stop_stimulation(&h, StopReason::Stall).await;
-                    if !send_stall(
-                        &service,
-                        &h,
-                        &out,
-                        st,
-                        &last,
-                        last_seq.unwrap_or(0),
-                        rejected,
-                    )
-                    .await
+                    if !stop_for_stall(&service, &h, &out, &last, last_seq.unwrap_or(0), rejected)
+                        .await
                     {
                         break Some(StopReason::Disconnect);
                     }

@@ -54,7 +54,10 @@ const GRPC_MAX_CONCURRENT_STREAMS: u32 = 32;
 /// from a frame's decoding on, looked fine); a full window holds the device back instead,
 /// which it sees and the load test counts.
 const GRPC_STREAM_WINDOW_BYTES: u32 = 64 * 1024;
-const GRPC_CONNECTION_WINDOW_BYTES: u32 = 256 * 1024;
+/// A connection's window is every stream's: behind a gateway (Envoy multiplexes its
+/// streams to a replica over few connections) one lagging stream's backlog must not hold
+/// back the others on its connection.
+const GRPC_CONNECTION_WINDOW_BYTES: u32 = GRPC_MAX_CONCURRENT_STREAMS * GRPC_STREAM_WINDOW_BYTES;
 
 /// Open the store, start the service and bind both servers.
 pub async fn start(cfg: ServeConfig) -> Result<Running, String> {

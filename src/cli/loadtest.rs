@@ -39,6 +39,10 @@ pub struct LoadtestArgs {
     pub jobs: usize,
     #[arg(long, default_value_t = 512)]
     pub job_targets: usize,
+    /// HTTP/2 connections that the streams share (0: one per stream, as devices that
+    /// reach the server directly).
+    #[arg(long, default_value_t = 0)]
+    pub connections: usize,
     #[arg(long)]
     pub json: bool,
 }
@@ -465,8 +469,10 @@ async fn drive(
             tokio::spawn(async move { run_jobs(http, &key, k, targets, &streaming).await })
         })
         .collect();
+    let shared = connect_shared(grpc, args.connections.min(args.sessions)).await?;
     let mut tasks = Vec::new();
     for (i, sid) in sessions.iter().enumerate() {
+        let connection = (!shared.is_empty()).then(|| shared[i % shared.len()].clone());
         let (sid, key, channels, fs, frame_ms) = (
             sid.clone(),
             key.to_string(),
@@ -476,7 +482,7 @@ async fn drive(
         );
         tasks.push(tokio::spawn(async move {
             stream_one(
-                grpc, &key, &sid, i as u64, channels, fs, frame_len, frames, frame_ms,
+                grpc, connection, &key, &sid, i as u64, channels, fs, frame_len, frames, frame_ms,
             )
             .await
         }));
@@ -654,6 +660,28 @@ async fn run_jobs(
     stats
 }
 
+async fn connect(grpc: SocketAddr) -> Result<tonic::transport::Channel, String> {
+    tonic::transport::Endpoint::from_shared(format!("http://{grpc}"))
+        .map_err(|e| e.to_string())?
+        .tcp_nodelay(true)
+        .connect()
+        .await
+        .map_err(|e| format!("connect: {e}"))
+}
+
+/// `n` HTTP/2 connections for the streams to share, as a gateway's upstream pool does
+/// (Envoy multiplexes its streams to a replica over one connection per worker).
+async fn connect_shared(
+    grpc: SocketAddr,
+    n: usize,
+) -> Result<Vec<tonic::transport::Channel>, CliError> {
+    let mut shared = Vec::with_capacity(n);
+    for _ in 0..n {
+        shared.push(connect(grpc).await.map_err(CliError::Usage)?);
+    }
+    Ok(shared)
+}
+
 fn fs_per_update(fs_hz: f64) -> f64 {
     fs_hz / 30.0
 }
@@ -661,6 +689,7 @@ fn fs_per_update(fs_hz: f64) -> f64 {
 #[allow(clippy::too_many_arguments)]
 async fn stream_one(
     grpc: SocketAddr,
+    connection: Option<tonic::transport::Channel>,
     key: &str,
     sid: &str,
     seed: u64,
@@ -671,20 +700,15 @@ async fn stream_one(
     frame_ms: f64,
 ) -> StreamStats {
     let mut stats = StreamStats::default();
-    let channel = match tonic::transport::Endpoint::from_shared(format!("http://{grpc}"))
-        .map(|e| e.tcp_nodelay(true))
-    {
-        Ok(e) => match e.connect().await {
+    let channel = match connection {
+        Some(c) => c,
+        None => match connect(grpc).await {
             Ok(c) => c,
             Err(e) => {
-                stats.errors.push(format!("connect: {e}"));
+                stats.errors.push(e);
                 return stats;
             }
         },
-        Err(e) => {
-            stats.errors.push(e.to_string());
-            return stats;
-        }
     };
     let Ok(header) = format!("Bearer {key}").parse::<tonic::metadata::MetadataValue<_>>() else {
         stats.errors.push("bad key".into());

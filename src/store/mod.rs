@@ -129,9 +129,7 @@ struct Budgets {
 
 #[derive(Default)]
 struct Queued {
-    records: usize,
-    /// Of `records`, telemetry.
-    telemetry: usize,
+    taken: Taken,
     dropped: u64,
 }
 
@@ -146,6 +144,13 @@ impl Taken {
     fn add(&mut self, kind: RecordKind) {
         self.records += 1;
         self.telemetry += usize::from(kind == RecordKind::Telemetry);
+    }
+
+    /// One record of `kind`.
+    fn one(kind: RecordKind) -> Taken {
+        let mut taken = Taken::default();
+        taken.add(kind);
+        taken
     }
 }
 
@@ -162,12 +167,10 @@ impl Budgets {
             Some(q) => q,
             None => m.entry(session.to_string()).or_default(),
         };
-        let telemetry = kind == RecordKind::Telemetry;
-        if q.records < SESSION_RECORD_BUDGET
-            && (!telemetry || q.telemetry < SESSION_TELEMETRY_BUDGET)
+        if q.taken.records < SESSION_RECORD_BUDGET
+            && (kind != RecordKind::Telemetry || q.taken.telemetry < SESSION_TELEMETRY_BUDGET)
         {
-            q.records += 1;
-            q.telemetry += usize::from(telemetry);
+            q.taken.add(kind);
             return true;
         }
         q.dropped += 1;
@@ -190,9 +193,9 @@ impl Budgets {
         let mut m = self.lock();
         for (session, n) in counts {
             if let Some(q) = m.get_mut(session) {
-                q.records = q.records.saturating_sub(n.records);
-                q.telemetry = q.telemetry.saturating_sub(n.telemetry);
-                if q.records == 0 {
+                q.taken.records = q.taken.records.saturating_sub(n.records);
+                q.taken.telemetry = q.taken.telemetry.saturating_sub(n.telemetry);
+                if q.taken.records == 0 {
                     m.remove(session);
                 }
             }
@@ -337,19 +340,18 @@ impl Store {
             return;
         };
         let record = e.into_inner();
-        let budgeted = record.budgeted().map(|(_, kind)| kind);
-        let n = self.dropped.count(budgeted);
+        let budgeted = record.budgeted();
+        let kind = budgeted.map(|(_, kind)| kind);
+        let n = self.dropped.count(kind);
         if n % 1000 == 1 {
             tracing::warn!(
                 dropped_total = n,
-                kind = ?budgeted,
+                kind = ?kind,
                 "the write queue is full: a telemetry, stimulation-log or state record was dropped"
             );
         }
-        if let Some((session, kind)) = record.budgeted() {
-            let mut taken = Taken::default();
-            taken.add(kind);
-            self.budgets.release([(session, taken)]);
+        if let Some((session, kind)) = budgeted {
+            self.budgets.release([(session, Taken::one(kind))]);
         }
     }
 
@@ -460,9 +462,7 @@ async fn batch_writer(
             match per_session.get_mut(s) {
                 Some(n) => n.add(kind),
                 None => {
-                    let mut n = Taken::default();
-                    n.add(kind);
-                    per_session.insert(s.to_string(), n);
+                    per_session.insert(s.to_string(), Taken::one(kind));
                 }
             }
         }
