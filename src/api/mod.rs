@@ -46,7 +46,7 @@ pub struct Running {
 const GRPC_KEEPALIVE_INTERVAL: std::time::Duration = std::time::Duration::from_secs(2);
 const GRPC_KEEPALIVE_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(3);
 /// HTTP/2 streams at once on one connection: a device needs one, a dashboard a few.
-const GRPC_MAX_CONCURRENT_STREAMS: u32 = 32;
+pub(crate) const GRPC_MAX_CONCURRENT_STREAMS: u32 = 32;
 /// Bytes a stream (a connection) may have in flight toward the server: about 1 s of the
 /// largest default stream (8 channels × 2 kHz of f32 is 64 kB/s). hyper's default, 1 MiB
 /// each, let an overloaded server buffer 15 s of every device's EMG unseen (at 300

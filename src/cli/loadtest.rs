@@ -236,6 +236,14 @@ pub fn run(args: LoadtestArgs) -> Result<(), CliError> {
     if !(8..=4096).contains(&args.job_targets) {
         return Err(CliError::Usage("--job-targets: between 8 and 4096".into()));
     }
+    // The server opens at most this many streams on a connection; the rest would wait.
+    let per_connection = crate::api::GRPC_MAX_CONCURRENT_STREAMS as usize;
+    let fewest = args.sessions.div_ceil(per_connection);
+    if args.connections != 0 && args.connections < fewest {
+        return Err(CliError::Usage(format!(
+            "--connections: 0 (one per stream) or at least {fewest}: the server takes {per_connection} streams on a connection"
+        )));
+    }
     let dir = std::env::temp_dir().join(format!("fesarm-loadtest-{}", std::process::id()));
     std::fs::create_dir_all(&dir).map_err(|e| CliError::Usage(e.to_string()))?;
     let result = run_in(&args, &dir);
@@ -312,8 +320,12 @@ fn run_in(args: &LoadtestArgs, dir: &std::path::Path) -> Result<(), CliError> {
         );
     } else {
         let g = |k: &str| report[k].clone();
+        let connections = match args.connections {
+            0 => "one connection each".to_string(),
+            n => format!("{n} shared connections"),
+        };
         println!(
-            "{} sessions × {} channels at {} Hz for {} s over gRPC",
+            "{} sessions × {} channels at {} Hz for {} s over gRPC ({connections})",
             args.sessions, args.channels, args.fs_hz, args.duration_s
         );
         println!(
@@ -568,6 +580,7 @@ async fn drive(
         "cpu_generator_s": cpu_after.generator_s - cpu_before.generator_s,
         "rss_idle_mb": mb(rss_idle),
         "rss_streaming_mb": mb(rss_streaming),
+        "connections": args.connections,
         "jobs": args.jobs,
         "job_targets": args.job_targets,
         "jobs_started": jobs.started,

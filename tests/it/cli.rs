@@ -504,4 +504,29 @@ fn loadtest_refuses_bad_arguments() {
         &fesarm(&["loadtest", "--duration-s", "0"]),
         &["--duration-s"],
     );
+    // 100 streams do not fit on 2 connections of 32 streams each.
+    assert_clean_error(
+        &fesarm(&["loadtest", "--sessions", "100", "--connections", "2"]),
+        &["--connections", "at least 4"],
+    );
+}
+
+/// Streams sharing one HTTP/2 connection, as behind the gateway, all get their updates.
+#[test]
+fn loadtest_streams_share_a_connection() {
+    let out = fesarm(&[
+        "loadtest",
+        "--sessions",
+        "3",
+        "--duration-s",
+        "1",
+        "--connections",
+        "1",
+        "--json",
+    ]);
+    assert_success(&out);
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON report");
+    assert_eq!(r["errors"], 0, "{r}");
+    assert_eq!(r["connections"], 1, "{r}");
+    assert!(r["updates"].as_u64().is_some_and(|u| u > 0), "{r}");
 }
